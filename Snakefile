@@ -1,0 +1,23 @@
+# calyxcheck: which kidney calyces did a ureteroscopy trainee explore?
+#   snakemake --cores N --configfile DIR/config.yaml
+# See workflow/schemas/config.schema.yaml for every config key and workflow/rules/ for the stages.
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "config.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/frames.smk"
+
+
+localrules:
+    all,
+
+
+rule all:
+    input:
+        all_targets,
+    default_target: True

@@ -1,0 +1,164 @@
+"""Small file helpers shared by the stages: atomic writers and a strict TSV reader.
+
+Every writer here writes to a temporary name in the destination folder and renames it into place
+with :func:`os.replace`, which is atomic on POSIX file systems: a reader (or Snakemake deciding
+what is up to date) sees either the old file, the complete new one, or nothing -- never a half
+written file left behind by a killed job.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import uuid
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "SheetError",
+    "atomic_path",
+    "atomic_write_image",
+    "atomic_write_parquet",
+    "read_sheet",
+    "read_sheet_rows",
+]
+
+
+class SheetError(ValueError):
+    """A sample sheet (TSV) is malformed or inconsistent; the message names the sheet and row."""
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; rename it onto ``path`` if the block succeeds.
+
+    Parameters
+    ----------
+    path : path-like
+        Final destination. Its folder is created if missing.
+    suffix : str, optional
+        Suffix of the temporary name. Defaults to ``path``'s own suffix, because some writers
+        (``cv2.imwrite``) pick the file format from the extension.
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary path to write to. It is removed if the block raises.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = path.suffix if suffix is None else suffix
+    # Same folder as the destination, so that os.replace never crosses a file system. A unique
+    # name rather than mkstemp: mkstemp creates the file 0600, which would survive the rename
+    # and hide results from the rest of a lab sharing the folder; the writer's own open()
+    # honours the umask.
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:12]}.tmp{suffix}"
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_parquet(table, path: str | os.PathLike) -> Path:
+    """Write a :class:`pyarrow.Table` to ``path`` atomically.
+
+    Parameters
+    ----------
+    table : pyarrow.Table
+        The table, schema metadata included.
+    path : path-like
+        Destination ``.parquet`` file.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path``.
+    """
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+    return path
+
+
+def atomic_write_image(path: str | os.PathLike, image: np.ndarray, params: Sequence[int] = ()) -> Path:
+    """Write an image with ``cv2.imwrite`` atomically; the format follows ``path``'s extension.
+
+    Raises
+    ------
+    OSError
+        When OpenCV reports that it could not write the file (cv2 only returns ``False``).
+    """
+    import cv2
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), image, list(params)):
+            raise OSError(f"{path}: OpenCV could not write the image")
+    return path
+
+
+def read_sheet_rows(path: str | os.PathLike) -> list[tuple[int, dict[str, str]]]:
+    """Read a tab-separated sheet with a header line, keeping each row's line number.
+
+    Cells and header names are stripped of surrounding white space; blank lines are skipped.
+
+    Parameters
+    ----------
+    path : path-like
+        The TSV file.
+
+    Returns
+    -------
+    list of (int, dict)
+        ``(line_number, {column: value})`` per data row; line numbers are 1-based, as an editor
+        shows them, so that error messages can point at the row.
+
+    Raises
+    ------
+    SheetError
+        The file is missing or empty, a header name is empty or repeated, or a row has a
+        different number of cells than the header.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SheetError(f"{path}: sample sheet not found")
+    with path.open(newline="", encoding="utf-8-sig") as fh:
+        # QUOTE_NONE: paths and ids never need quoting, and a stray quote must stay visible.
+        reader = csv.reader(fh, delimiter="\t", quoting=csv.QUOTE_NONE)
+        header: list[str] | None = None
+        rows: list[tuple[int, dict[str, str]]] = []
+        for cells in reader:
+            if not any(c.strip() for c in cells):
+                continue
+            cells = [c.strip() for c in cells]
+            if header is None:
+                header = cells
+                if any(not name for name in header):
+                    raise SheetError(f"{path}: line {reader.line_num}: empty column name in the header")
+                repeated = sorted({name for name in header if header.count(name) > 1})
+                if repeated:
+                    raise SheetError(f"{path}: line {reader.line_num}: repeated column(s) {', '.join(repeated)}")
+                continue
+            if len(cells) != len(header):
+                raise SheetError(
+                    f"{path}: line {reader.line_num}: {len(cells)} tab-separated cells, but the header "
+                    f"has {len(header)} columns ({', '.join(header)})")
+            rows.append((reader.line_num, dict(zip(header, cells))))
+    if header is None:
+        raise SheetError(f"{path}: empty sheet (no header line)")
+    return rows
+
+
+def read_sheet(path: str | os.PathLike) -> list[dict[str, str]]:
+    """Read a tab-separated sheet with a header line into one ``dict`` per row.
+
+    See :func:`read_sheet_rows` for the parsing rules and errors.
+    """
+    return [row for _, row in read_sheet_rows(path)]

@@ -1,0 +1,219 @@
+"""Endoscope renderer: Embree ray casting from inside the lumen.
+
+Image formation, in order: one ray per pixel inside the field stop through the distorted lens
+(:meth:`Camera.pixel_rays`); first hit on the wall or a stone (Embree via trimesh/embreex);
+albedo from the baked texture; a point light at the camera with inverse-square fall-off, an LED
+beam profile, Lambert + Blinn-Phong specular (wet mucosa) shading and a little inter-reflection;
+motion blur as the mean of sub-frames along the motion during the exposure (flow-warped);
+auto-exposure from the 90th-percentile luminance; vignetting; shot and read noise; sRGB-like
+gamma; the black circular field stop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation, Slerp
+
+from ..camera import Camera, camera_center
+from .texture import WallTexture
+
+AMBIENT = 0.06            # share of the mean irradiance that arrives by inter-reflection
+SPECULAR = 0.35
+SHININESS = 60.0
+STONE_RGB = np.array([0.78, 0.70, 0.52])
+MAX_SUBFRAMES = 16
+
+
+@dataclass
+class Frame:
+    """One rendered image and what the renderer knows about it."""
+
+    image: np.ndarray        # (h, w, 3) uint8 BGR
+    depth_mm: np.ndarray     # (h, w) float32 distance along the ray to the first hit; inf: none
+    hit_mm: np.ndarray       # (h, w, 3) float32 first-hit points in world mm (NaN: none)
+    n_subframes: int
+
+
+class Scene:
+    """A phantom as the camera sees it: the wall mesh, kidney stones, and the baked texture.
+
+    Parameters
+    ----------
+    wall : trimesh.Trimesh
+        Lumen wall in world mm.
+    stones : trimesh.Trimesh or None
+        Stones (absent from the CT), world mm.
+    texture : WallTexture
+    """
+
+    def __init__(self, wall: trimesh.Trimesh, stones: trimesh.Trimesh | None, texture: WallTexture):
+        parts = [wall] + ([stones] if stones is not None and len(stones.faces) else [])
+        self.mesh = trimesh.util.concatenate(parts) if len(parts) > 1 else wall.copy()
+        self.n_wall_faces = len(wall.faces)
+        self.texture = texture
+        self.vertex_normals = np.asarray(self.mesh.vertex_normals, np.float32)
+        self.faces = np.asarray(self.mesh.faces, np.int64)
+        # embreex directly: its hit record carries the barycentric (u, v) and distance, which
+        # trimesh's wrapper recomputes in Python at several times Embree's own cost
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self._embree = rtcore_scene.EmbreeScene()
+        TriangleMesh(self._embree, np.asarray(self.mesh.vertices, np.float32),
+                     self.faces.astype(np.int32))
+        self._ray_cache: dict[Camera, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _camera_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+        if camera not in self._ray_cache:
+            mask = camera.field_mask()
+            self._ray_cache[camera] = (mask, camera.pixel_rays()[mask])
+        return self._ray_cache[camera]
+
+    def cast(self, camera: Camera, R: np.ndarray, t: np.ndarray):
+        """First hits of the pixel rays inside the field stop.
+
+        Returns
+        -------
+        ray_idx : (m,) indices into the masked pixels whose ray hit something
+        tri : (m,) triangle ids
+        bary : (m, 3) barycentric coordinates of the hits
+        dist : (m,) distance from the camera centre, mm
+        dirs_world : (k, 3) unit ray directions of all masked pixels
+        """
+        _, rays_cam = self._camera_rays(camera)
+        dirs = (rays_cam @ R).astype(np.float32)  # R^T @ d per row: camera -> world directions
+        origin = camera_center(R, t)
+        origins = np.broadcast_to(origin.astype(np.float32), dirs.shape).copy()
+        res = self._embree.run(origins, dirs, output=1)
+        ray_idx = np.nonzero(res["geomID"] >= 0)[0]
+        u, v = res["u"][ray_idx], res["v"][ray_idx]
+        bary = np.stack([1.0 - u - v, u, v], axis=1)
+        return ray_idx, res["primID"][ray_idx].astype(np.int64), bary, res["tfar"][ray_idx], dirs
+
+    def radiance(self, camera: Camera, R: np.ndarray, t: np.ndarray):
+        """Linear RGB radiance of the masked pixels (k, 3), depth (k,), hit points (k, 3)."""
+        ray_idx, tri, bary, dist, dirs = self.cast(camera, R, t)
+        k = len(dirs)
+        origin = camera_center(R, t)
+        rgb = np.zeros((k, 3), np.float32)
+        depth = np.full(k, np.inf, np.float32)
+        hits = np.full((k, 3), np.nan, np.float32)
+        if len(tri) == 0:
+            return rgb, depth, hits
+        d = dirs[ray_idx]
+        hit = origin + d * dist[:, None]
+        vn = self.vertex_normals[self.faces[tri]]                # (m, 3, 3)
+        n = np.einsum("mi,mij->mj", bary, vn)
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        cos_i = np.abs(np.einsum("ij,ij->i", n, d))
+        footprint = dist / (camera.fx * np.maximum(cos_i, 0.25))
+        albedo = self.texture.albedo(hit, n, footprint)
+        stone = tri >= self.n_wall_faces
+        if stone.any():
+            albedo[stone] = STONE_RGB * (0.75 + 0.5 * albedo[stone] / self.texture.base_rgb)
+        cam_axis = R[2]
+        beam = np.clip(d @ cam_axis, 0.0, 1.0) ** 1.5             # LED angular profile
+        irradiance = beam / np.maximum(dist, 0.5) ** 2
+        shade = albedo * (cos_i * irradiance)[:, None]
+        shade += AMBIENT * albedo * float(np.median(irradiance))
+        spec = SPECULAR * cos_i ** SHININESS * irradiance
+        spec[stone] *= 0.3                                        # stones are matte
+        rgb[ray_idx] = shade + spec[:, None]
+        depth[ray_idx] = dist
+        hits[ray_idx] = hit
+        return rgb, depth, hits
+
+
+def interpolate_pose(R0, t0, R1, t1, a: float):
+    """Pose at fraction ``a`` from pose 0 to pose 1: camera centre linear, rotation slerp."""
+    rots = Rotation.from_matrix(np.stack([R0, R1]))
+    R = Slerp([0.0, 1.0], rots)([a]).as_matrix()[0]
+    c = (1 - a) * camera_center(R0, t0) + a * camera_center(R1, t1)
+    return R, -R @ c
+
+
+def blur_length_px(camera: Camera, hits: np.ndarray, R_prev, t_prev, R, t) -> float:
+    """90th percentile image motion (px) of the wall points ``hits`` (k, 3) between two poses."""
+    ok = np.isfinite(hits[:, 0])
+    if ok.sum() < 10:
+        return 0.0
+    pts = hits[ok][:: max(1, ok.sum() // 2000)].astype(np.float64)
+    uv1 = camera.project(pts @ R.T + t)
+    uv0 = camera.project(pts @ R_prev.T + t_prev)
+    m = np.linalg.norm(uv1 - uv0, axis=1)
+    m = m[np.isfinite(m)]
+    return float(np.percentile(m, 90)) if len(m) else 0.0
+
+
+def _flow_blur(camera: Camera, mask: np.ndarray, rgb: np.ndarray, hits: np.ndarray,
+               R0, t0, n_sub: int) -> np.ndarray:
+    """Mean of ``n_sub`` sub-frame images along the motion from pose 0 to the frame's pose.
+
+    Each sub-frame is the sharp image backward-warped by a fraction of the optical flow of the
+    visible wall points (their projection at the exposure-start pose minus their pixel). Within
+    one exposure the flow is close to linear in time, so one projection serves all sub-frames;
+    the approximation is exact away from occlusion boundaries and costs one remap per sub-frame
+    instead of a ray cast.
+    """
+    import cv2
+
+    h, w = mask.shape
+    img = np.zeros((h, w, 3), np.float32)
+    img[mask] = rgb
+    yy, xx = np.nonzero(mask)
+    ok = np.isfinite(hits[:, 0])
+    uv = np.full((len(hits), 2), np.nan)
+    uv[ok] = camera.project(hits[ok].astype(np.float64) @ R0.T + t0)
+    flow = np.where(np.isfinite(uv), uv - np.stack([xx, yy], axis=1), 0.0).astype(np.float32)
+    grid_x = np.tile(np.arange(w, dtype=np.float32), (h, 1))
+    grid_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
+    acc = img.copy()
+    for s in range(1, n_sub):
+        a = s / (n_sub - 1)  # 1 at the exposure start
+        map_x, map_y = grid_x.copy(), grid_y.copy()
+        map_x[mask] -= a * flow[:, 0]
+        map_y[mask] -= a * flow[:, 1]
+        acc += cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return (acc / n_sub)[mask]
+
+
+def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
+                 rng: np.random.Generator, prev_pose: tuple | None = None, shutter: float = 0.25,
+                 noise: float = 1.0) -> Frame:
+    """Render one video frame at pose (R, t) (cam_from_world, mm).
+
+    ``prev_pose`` (R, t) is the previous frame's pose; the exposure covers the last ``shutter``
+    fraction of the frame interval, integrated with as many sub-frames as the image motion needs
+    (about one per pixel of blur, at most ``MAX_SUBFRAMES``; see :func:`_flow_blur`).
+    """
+    rgb, depth, hits = scene.radiance(camera, R, t)
+    mask, _ = scene._camera_rays(camera)
+    n_sub = 1
+    if prev_pose is not None and shutter > 0:
+        R0, t0 = interpolate_pose(prev_pose[0], prev_pose[1], R, t, 1.0 - shutter)
+        blur = blur_length_px(camera, hits, R0, t0, R, t)
+        n_sub = int(np.clip(np.ceil(blur / 1.0), 1, MAX_SUBFRAMES))
+        if n_sub > 1:
+            rgb = _flow_blur(camera, mask, rgb, hits, R0, t0, n_sub)
+    mask, _ = scene._camera_rays(camera)
+    lum = rgb @ np.array([0.3, 0.59, 0.11], np.float32)
+    gain = 0.8 / max(float(np.percentile(lum, 90)), 1e-6)
+    img = rgb * gain
+    # vignetting: radial loss of the relay optics
+    yy, xx = np.nonzero(mask)
+    r2 = ((xx - camera.cx) ** 2 + (yy - camera.cy) ** 2) / max(camera.mask_radius, 1.0) ** 2
+    img *= (1.0 - 0.35 * r2)[:, None]
+    if noise > 0:
+        sigma = noise * np.sqrt(0.0015 * np.clip(img, 0, None) + 0.004 ** 2)
+        img = img + sigma * rng.standard_normal(img.shape).astype(np.float32)
+    img = np.clip(img, 0.0, 1.0) ** (1 / 2.2)
+    out = np.zeros((camera.height, camera.width, 3), np.uint8)
+    out[mask] = np.round(img[:, ::-1] * 255).astype(np.uint8)  # RGB -> BGR
+    depth_img = np.full((camera.height, camera.width), np.inf, np.float32)
+    depth_img[mask] = depth
+    hit_img = np.full((camera.height, camera.width, 3), np.nan, np.float32)
+    hit_img[mask] = hits
+    return Frame(out, depth_img, hit_img, n_sub)

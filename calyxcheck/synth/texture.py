@@ -1,0 +1,192 @@
+"""Baked procedural wall texture, looked up by triplanar mapping with mip levels.
+
+Evaluating a multi-octave procedural texture at every ray hit dominated render time in a
+prototype, so the texture is baked once per phantom:
+
+* three periodic 2-D albedo tiles (one per projection plane) holding the fine detail — mucosal
+  grain, sparse vessels — at ~16 µm per texel, each with a box-filtered mip pyramid so that a
+  distant wall is not aliased (aliasing would flicker frame to frame, which real video does not);
+* a coarse 3-D volume (1 mm grid over the phantom) holding soft colour patches and a domain warp
+  that breaks the tiles' periodicity, so no two places of the phantom look the same.
+
+Two realism settings: ``realistic`` (the default: soft patches, sparse vessels, low-contrast
+grain — what a silicone phantom or urothelium looks like, hard for feature matching) and
+``dense`` (high-contrast multi-scale speckle; easy for SfM, for experiments only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter, map_coordinates
+
+TILE_PX = 1024
+TILE_MM = 16.0
+VOLUME_STEP_MM = 1.0
+PLANE_AXES = np.array([[1, 2], [0, 2], [0, 1]])  # tile k spans these world axes
+TEXTURES = ("realistic", "dense")
+
+
+def _periodic_noise(rng: np.random.Generator, n: int, sigma_px: float) -> np.ndarray:
+    """(n, n) zero-mean unit-std noise, periodic, with features of ~sigma_px texels."""
+    white = rng.standard_normal((n, n))
+    f = np.fft.fftfreq(n)
+    fx, fy = np.meshgrid(f, f)
+    g = np.exp(-2 * (np.pi * sigma_px) ** 2 * (fx ** 2 + fy ** 2))
+    out = np.real(np.fft.ifft2(np.fft.fft2(white) * g))
+    return (out - out.mean()) / (out.std() + 1e-12)
+
+
+def _vessels(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
+    """(n, n) float in [0, 1]: opacity of a sparse, branching, periodic vessel network."""
+    import cv2
+
+    canvas = np.zeros((3 * n, 3 * n), np.float32)  # draw on a 3×3 tiling, fold back: periodic
+    for _ in range(count):
+        p = rng.uniform(n, 2 * n, 2)
+        heading = rng.uniform(0, 2 * np.pi)
+        width = rng.uniform(3.0, 12.0)
+        stack = [(p, heading, width, int(rng.integers(60, 160)))]
+        while stack:
+            p, heading, width, steps = stack.pop()
+            pts = [p.copy()]
+            for _ in range(steps):
+                heading += rng.normal(0, 0.12)
+                p = p + 6.0 * np.array([np.cos(heading), np.sin(heading)])
+                pts.append(p.copy())
+                if width > 3.5 and rng.random() < 0.015:
+                    stack.append((p.copy(), heading + rng.choice([-1, 1]) * rng.uniform(0.5, 1.2),
+                                  width * 0.6, steps // 2))
+            cv2.polylines(canvas, [np.round(np.array(pts) * 4).astype(np.int32)], False, 1.0,
+                          thickness=max(1, int(round(width))), lineType=cv2.LINE_AA, shift=2)
+    folded = sum(canvas[i * n:(i + 1) * n, j * n:(j + 1) * n] for i in range(3) for j in range(3))
+    return np.clip(gaussian_filter(folded, 1.5, mode="wrap"), 0.0, 1.0)
+
+
+def _make_tile(rng: np.random.Generator, kind: str) -> np.ndarray:
+    """(TILE_PX, TILE_PX, 3) float32 RGB albedo multiplier around 1."""
+    n = TILE_PX
+    if kind == "dense":
+        speckle = (0.55 * _periodic_noise(rng, n, 3.0) + 0.45 * _periodic_noise(rng, n, 10.0)
+                   + 0.35 * _periodic_noise(rng, n, 30.0))
+        lum = 1.0 + 0.32 * np.tanh(speckle)
+        tile = np.repeat(lum[..., None], 3, axis=2)
+    else:
+        grain = 0.045 * _periodic_noise(rng, n, 2.5) + 0.04 * _periodic_noise(rng, n, 8.0)
+        mottle = 0.07 * _periodic_noise(rng, n, 40.0)
+        lum = 1.0 + grain + mottle
+        tile = np.repeat(lum[..., None], 3, axis=2)
+        ves = _vessels(rng, n, count=int(rng.integers(5, 9)))[..., None]
+        vessel_rgb = np.array([0.55, 0.22, 0.28])
+        tile = tile * (1 - 0.75 * ves) + vessel_rgb / np.array([0.86, 0.58, 0.52]) * 0.75 * ves
+    return tile.astype(np.float32)
+
+
+def _mips(tile: np.ndarray, levels: int) -> list[np.ndarray]:
+    out = [tile]
+    for _ in range(levels - 1):
+        t = out[-1]
+        out.append(0.25 * (t[0::2, 0::2] + t[1::2, 0::2] + t[0::2, 1::2] + t[1::2, 1::2]))
+    return out
+
+
+@dataclass
+class WallTexture:
+    """Baked texture of one phantom; see the module docstring."""
+
+    mips: list[list[np.ndarray]]   # [plane][level] -> (n, n, 3) float32
+    volume: np.ndarray             # (nx, ny, nz, 3) float32: patch, warp_u, warp_v
+    volume_origin: np.ndarray      # (3,) mm
+    base_rgb: np.ndarray           # (3,) albedo of the wall
+    patch_amp: float
+    _flat_cache: tuple | None = None
+
+    @classmethod
+    def bake(cls, seed: int, bbox_lo: np.ndarray, bbox_hi: np.ndarray, kind: str = "realistic") -> "WallTexture":
+        if kind not in TEXTURES:
+            raise ValueError(f"unknown texture {kind!r}; choose one of {TEXTURES}")
+        rng = np.random.default_rng([seed, 7919])
+        levels = int(np.log2(TILE_PX)) - 2
+        mips = [_mips(_make_tile(rng, kind), levels) for _ in range(3)]
+        lo = np.asarray(bbox_lo, float) - 2.0
+        shape = tuple(np.ceil((np.asarray(bbox_hi) + 2.0 - lo) / VOLUME_STEP_MM).astype(int) + 1)
+        vol = np.stack([gaussian_filter(rng.standard_normal(shape), s) for s in (3.0, 6.0, 6.0)], -1)
+        vol /= vol.reshape(-1, 3).std(0) + 1e-12
+        patch_amp = 0.22 if kind == "realistic" else 0.10
+        return cls(mips, vol.astype(np.float32), lo, np.array([0.86, 0.58, 0.52]), patch_amp)
+
+    def albedo(self, p: np.ndarray, normal: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
+        """Albedo at wall points.
+
+        Parameters
+        ----------
+        p : (n, 3) hit points, mm
+        normal : (n, 3) unit surface normals
+        footprint_mm : (n,) size of one image pixel on the wall, mm (selects the mip level)
+
+        Returns
+        -------
+        (n, 3) float32 RGB albedo in [0, 1]
+        """
+        coords = ((p - self.volume_origin) / VOLUME_STEP_MM).T
+        vol = np.stack([map_coordinates(self.volume[..., c], coords, order=1, mode="nearest")
+                        for c in range(3)], axis=1)
+        warp = vol[:, 1:] * 1.5  # mm of domain warp
+        # triplanar weights; the weakest of the three planes is dropped (with |n|^4 weights it
+        # carries < 10 % almost everywhere), which saves a third of the lookups
+        w = np.abs(normal).astype(np.float32) ** 4
+        planes = np.argsort(-w, axis=1)[:, :2]
+        w2 = np.take_along_axis(w, planes, axis=1)
+        w2 /= w2.sum(axis=1, keepdims=True)
+        pw = p + np.stack([warp[:, 0], warp[:, 1], warp[:, 0]], axis=1)  # warped position
+        # plane k projects onto axes PLANE_AXES[k]
+        ua = np.take_along_axis(pw, PLANE_AXES[planes, 0], axis=1) / TILE_MM
+        ub = np.take_along_axis(pw, PLANE_AXES[planes, 1], axis=1) / TILE_MM
+        texel_mm = TILE_MM / TILE_PX
+        n_levels = len(self.mips[0])
+        level = np.clip(np.log2(np.maximum(footprint_mm, 1e-6) / texel_mm), 0, n_levels - 1.001)
+        l0 = np.floor(level).astype(np.int64)
+        frac = (level - l0)[:, None].astype(np.float32)
+        out = np.zeros((len(p), 3), np.float32)
+        for j in range(2):
+            uv = np.stack([ua[:, j], ub[:, j]], axis=1)
+            s = (self._sample(planes[:, j], uv, l0) * (1 - frac)
+                 + self._sample(planes[:, j], uv, l0 + 1) * frac)
+            out += w2[:, j:j + 1] * s
+        patch = 1.0 + self.patch_amp * np.tanh(vol[:, :1])
+        return np.clip(out * patch * self.base_rgb, 0.0, 1.0)
+
+    def _flat(self) -> tuple[np.ndarray, np.ndarray]:
+        """All planes' mip levels in one (total, 3) array, and the row offset of each
+        (plane, level), shape (3, n_levels)."""
+        if getattr(self, "_flat_cache", None) is None:
+            arrays, offsets, pos = [], np.zeros((3, len(self.mips[0])), np.int64), 0
+            for k, levels in enumerate(self.mips):
+                for lv, img in enumerate(levels):
+                    offsets[k, lv] = pos
+                    arrays.append(img.reshape(-1, 3))
+                    pos += img.shape[0] * img.shape[1]
+            self._flat_cache = (np.concatenate(arrays), offsets)
+        return self._flat_cache
+
+    def _sample(self, plane: np.ndarray, uv: np.ndarray, level: np.ndarray) -> np.ndarray:
+        """Bilinear lookup of the periodic tiles at per-point ``plane`` and mip ``level``.
+
+        plane, level : (n,) int; uv : (n, 2) in tile units. Returns (n, 3) float32.
+        """
+        flat, offsets = self._flat()
+        n = (TILE_PX >> level).astype(np.int64)
+        x = uv[:, 0] * n - 0.5
+        y = uv[:, 1] * n - 0.5
+        x0, y0 = np.floor(x), np.floor(y)
+        fx = (x - x0).astype(np.float32)[:, None]
+        fy = (y - y0).astype(np.float32)[:, None]
+        x0 = x0.astype(np.int64) % n
+        y0 = y0.astype(np.int64) % n
+        x1, y1 = (x0 + 1) % n, (y0 + 1) % n
+        base = offsets[plane, level]
+        r0, r1 = base + y0 * n, base + y1 * n
+        top = np.take(flat, r0 + x0, axis=0) * (1 - fx) + np.take(flat, r0 + x1, axis=0) * fx
+        bot = np.take(flat, r1 + x0, axis=0) * (1 - fx) + np.take(flat, r1 + x1, axis=0) * fx
+        return top * (1 - fy) + bot * fy
