@@ -161,7 +161,7 @@ def look_at(eye_mm: np.ndarray, forward: np.ndarray, up_hint: np.ndarray) -> tup
     z = np.asarray(forward, float)
     z = z / np.linalg.norm(z)
     up = np.asarray(up_hint, float)
-    x = np.cross(z, -up)
+    x = np.cross(z, up)
     if np.linalg.norm(x) < 1e-6:  # up parallel to forward: pick any perpendicular
         x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)

@@ -266,7 +266,7 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
                                  duration_s=round(trajs[p.video_id].n_frames / FPS, 2),
                                  intent={str(k): v for k, v in trajs[p.video_id].intent.items()})
                 for p in plans},
-        phantoms={pid: dict(calyces=ph.anatomy.calyx_table(),
+        phantoms={pid: dict(seed=scenes[pid]["seed"], calyces=ph.anatomy.calyx_table(),
                             hard_to_reach=[c.label for c in ph.anatomy.calyces if c.hard_to_reach],
                             extent_mm=np.round(ph.anatomy.bbox()[1] - ph.anatomy.bbox()[0], 1).tolist())
                   for pid, ph in phantoms.items()},

@@ -46,7 +46,7 @@ def _vessels(rng: np.random.Generator, n: int, count: int) -> np.ndarray:
     for _ in range(count):
         p = rng.uniform(n, 2 * n, 2)
         heading = rng.uniform(0, 2 * np.pi)
-        width = rng.uniform(3.0, 12.0)
+        width = rng.uniform(2.0, 10.0)
         stack = [(p, heading, width, int(rng.integers(60, 160)))]
         while stack:
             p, heading, width, steps = stack.pop()
@@ -68,18 +68,21 @@ def _make_tile(rng: np.random.Generator, kind: str) -> np.ndarray:
     """(TILE_PX, TILE_PX, 3) float32 RGB albedo multiplier around 1."""
     n = TILE_PX
     if kind == "dense":
-        speckle = (0.55 * _periodic_noise(rng, n, 3.0) + 0.45 * _periodic_noise(rng, n, 10.0)
-                   + 0.35 * _periodic_noise(rng, n, 30.0))
-        lum = 1.0 + 0.32 * np.tanh(speckle)
+        speckle = (0.6 * _periodic_noise(rng, n, 5.0) + 0.6 * _periodic_noise(rng, n, 12.0)
+                   + 0.4 * _periodic_noise(rng, n, 30.0))
+        lum = 1.0 + 0.55 * np.tanh(speckle)
         tile = np.repeat(lum[..., None], 3, axis=2)
     else:
-        grain = 0.045 * _periodic_noise(rng, n, 2.5) + 0.04 * _periodic_noise(rng, n, 8.0)
-        mottle = 0.07 * _periodic_noise(rng, n, 40.0)
-        lum = 1.0 + grain + mottle
+        # pigment mottling at 0.1–0.6 mm (what a cast silicone phantom or urothelium shows at a
+        # few mm), a faint grain that only resolves up close, and a vessel network
+        mottle = (0.10 * _periodic_noise(rng, n, 6.0) + 0.12 * _periodic_noise(rng, n, 14.0)
+                  + 0.09 * _periodic_noise(rng, n, 36.0))
+        grain = 0.05 * _periodic_noise(rng, n, 2.0)
+        lum = 1.0 + mottle + grain
         tile = np.repeat(lum[..., None], 3, axis=2)
-        ves = _vessels(rng, n, count=int(rng.integers(5, 9)))[..., None]
+        ves = _vessels(rng, n, count=int(rng.integers(10, 16)))[..., None]
         vessel_rgb = np.array([0.55, 0.22, 0.28])
-        tile = tile * (1 - 0.75 * ves) + vessel_rgb / np.array([0.86, 0.58, 0.52]) * 0.75 * ves
+        tile = tile * (1 - 0.7 * ves) + vessel_rgb / np.array([0.86, 0.58, 0.52]) * 0.7 * ves
     return tile.astype(np.float32)
 
 
