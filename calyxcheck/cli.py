@@ -44,6 +44,12 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mesh(args: argparse.Namespace) -> int:
+    from .segmentation import run
+
+    return run(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="calyxcheck", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -66,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--stride", type=int, default=2)
     f.add_argument("--format", choices=["jpg", "png"], default="jpg")
     f.set_defaults(func=_frames)
+
+    from .segmentation import add_arguments as mesh_arguments
+
+    m = sub.add_parser("mesh", help="CT label volume -> labelled triangle mesh (mm)")
+    mesh_arguments(m)
+    m.set_defaults(func=_mesh)
 
     c = sub.add_parser("calibrate", help="ChArUco images -> intrinsics.json")
     c.add_argument("images", help="folder of calibration images")

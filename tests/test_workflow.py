@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
@@ -53,6 +54,7 @@ def make_cohort(root: Path, rows=None, extra_config=None, black=()) -> Path:
             write_disc_video(video, n_frames=N_FRAMES.get(row[0], 8), seed=i,
                              gain=0.0 if row[0] in black else 1.0)
     write_tsv(data / "videos.tsv", HEADER, rows)
+    write_small_ct(data / "ct")
     write_tsv(data / "phantoms.tsv", ["phantom_id", "ct_path", "calyx_table"],
               [["P1", "ct/P1.nii.gz", "ct/P1_calyces.tsv"], ["P2", "ct/P2.nrrd", "ct/P2_calyces.tsv"]])
     config = {
@@ -66,6 +68,27 @@ def make_cohort(root: Path, rows=None, extra_config=None, black=()) -> Path:
     path = root / "cohort.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
+
+
+def write_small_ct(folder: Path) -> None:
+    """A NIfTI (P1) and an NRRD (P2) label volume: a pelvis ball with two calyx balls."""
+    import nibabel as nib
+    import nrrd
+
+    folder.mkdir(parents=True, exist_ok=True)
+    g = np.indices((24, 24, 24)).transpose(1, 2, 3, 0) - 12.0
+    vol = np.zeros((24, 24, 24), np.uint8)
+    vol[np.linalg.norm(g, axis=-1) < 7] = 1
+    for n, lab in enumerate((2, 3)):
+        vol[np.linalg.norm(g - [6, 8 * n - 4, 0], axis=-1) < 3] = lab
+    affine = np.diag([0.5, 0.5, 0.5, 1.0])
+    if not (folder / "P1.nii.gz").exists():
+        nib.save(nib.Nifti1Image(vol, affine), str(folder / "P1.nii.gz"))
+        nrrd.write(str(folder / "P2.nrrd"), vol, {"space": "left-posterior-superior",
+                                                  "space directions": np.diag([0.5, 0.5, 0.5]),
+                                                  "space origin": np.zeros(3)})
+    for p in ("P1", "P2"):
+        write_tsv(folder / f"{p}_calyces.tsv", ["label", "name"], [["2", "upper"], ["3", "lower"]])
 
 
 def config_of(root: Path) -> dict:

@@ -65,6 +65,22 @@ def frames_table(video):
     return f"{RESULTS}/frames/{video}/frames.parquet"
 
 
+def ct_volume(wildcards):
+    """CT label volume of one phantom_id (absolute, from the phantom sheet)."""
+    return PHANTOMS[wildcards.phantom]["ct_path"]
+
+
+def calyx_table(wildcards):
+    """Calyx table (label -> name TSV) of one phantom_id (absolute, from the phantom sheet);
+    none when the sheet leaves it empty (the names then come from a .seg.nrrd's segments)."""
+    return PHANTOMS[wildcards.phantom].get("calyx_table") or []
+
+
+def ct_mesh(phantom):
+    """Labelled CT mesh of one phantom_id (output of the mesh stage)."""
+    return f"{RESULTS}/reference/{phantom}/ct_mesh.ply"
+
+
 def all_targets(wildcards):
     """Everything the workflow builds by default; later stages add their outputs here."""
-    return [frames_table(video) for video in VIDEOS]
+    return [frames_table(video) for video in VIDEOS] + [ct_mesh(p) for p in PHANTOMS]

@@ -141,4 +141,36 @@ properties:
         minimum: 0
         default: 3
 
+  mesh:
+    description: >-
+      Stage 'mesh' (segmentation) -- each phantom's CT label volume to the lumen wall as a
+      triangle mesh in millimetres (marching cubes), with the CT label of every vertex.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      face_budget:
+        description: >-
+          Most triangles kept in the mesh; a larger marching-cubes surface is decimated
+          (quadric error, open3d) down to this many.
+        type: integer
+        minimum: 1000
+        default: 60000
+      smooth_sigma_vox:
+        description: >-
+          Gaussian sigma, in voxels of the volume's mean voxel size (cube root of the voxel
+          volume), with which the binary lumen mask is blurred before marching cubes at 0.5;
+          the blur is isotropic in mm. Removes the voxel staircase; 0 disables it.
+        type: number
+        minimum: 0
+        maximum: 3
+        default: 0.7
+      pelvis_label:
+        description: >-
+          CT label of the renal pelvis and ureter: part of the lumen but not a calyx. 0 when
+          the volume has no such label (every label is then a calyx).
+        type: integer
+        minimum: 0
+        default: 1
+
 required: [samples, phantoms, results, calibration]
