@@ -11,6 +11,7 @@ configfile: "config.yaml"
 
 include: "workflow/rules/common.smk"
 include: "workflow/rules/frames.smk"
+include: "workflow/rules/calibration.smk"
 include: "workflow/rules/mesh.smk"
 
 

@@ -400,3 +400,16 @@ def write_intrinsics(path: str | Path, camera: Camera, report: dict) -> None:
         Path(tmp).unlink(missing_ok=True)
         raise
     logger.info("wrote intrinsics to %s", path)
+
+
+def main(image_dir: str | Path, out_path: str | Path, conf: dict) -> Camera:
+    """Calibrate one scope from ``conf`` (keys ``board``, ``min_views``, ``max_rms_px``) and
+    write ``out_path``; what the workflow's ``calibrate`` rule runs."""
+    camera, report = calibrate_charuco(Path(image_dir), conf["board"],
+                                       min_views=int(conf["min_views"]),
+                                       max_rms_px=float(conf["max_rms_px"]))
+    write_intrinsics(out_path, camera, report)
+    logger.info("%s: fx %.2f fy %.2f cx %.2f cy %.2f, RMS %.3f px from %d views -> %s", image_dir,
+                camera.fx, camera.fy, camera.cx, camera.cy, report["rms_px"], report["n_views_used"],
+                out_path)
+    return camera

@@ -162,3 +162,21 @@ def read_sheet(path: str | os.PathLike) -> list[dict[str, str]]:
     See :func:`read_sheet_rows` for the parsing rules and errors.
     """
     return [row for _, row in read_sheet_rows(path)]
+
+
+def run_logged(log_path: str | os.PathLike, what: str, func, *args, **kwargs):
+    """Run ``func(*args, **kwargs)`` with logging sent to ``log_path``; log any failure there.
+
+    The Snakemake scripts are three lines around this: the job's log file gets the library's
+    progress messages and, on failure, the traceback, while the exception still propagates so
+    that Snakemake marks the job failed and removes its partial outputs.
+    """
+    import logging
+
+    logging.basicConfig(filename=str(log_path), filemode="w", level=logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
+    try:
+        return func(*args, **kwargs)
+    except Exception:
+        logging.getLogger("calyxcheck.rule").exception("%s failed", what)
+        raise

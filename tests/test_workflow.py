@@ -18,7 +18,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
+from calyxcheck.camera import Camera
 from calyxcheck.frames import frames_metadata
+from calyxcheck.synth.charuco import BOARD_DEFAULT, write_calibration_set
 from calyxcheck.io import SheetError, read_sheet
 from calyxcheck.sheets import ID_PATTERN, check_id, load_samples, wildcard_regex
 from test_frames import write_disc_video
@@ -55,6 +57,9 @@ def make_cohort(root: Path, rows=None, extra_config=None, black=()) -> Path:
                              gain=0.0 if row[0] in black else 1.0)
     write_tsv(data / "videos.tsv", HEADER, rows)
     write_small_ct(data / "ct")
+    if not (data / "calibration" / "scope-A").exists():
+        write_calibration_set(data / "calibration" / "scope-A", Camera.endoscope(256), BOARD_DEFAULT,
+                              n_images=10, seed=0)
     write_tsv(data / "phantoms.tsv", ["phantom_id", "ct_path", "calyx_table"],
               [["P1", "ct/P1.nii.gz", "ct/P1_calyces.tsv"], ["P2", "ct/P2.nrrd", "ct/P2_calyces.tsv"]])
     config = {

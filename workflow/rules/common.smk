@@ -65,6 +65,19 @@ def frames_table(video):
     return f"{RESULTS}/frames/{video}/frames.parquet"
 
 
+def calibration_images(wildcards):
+    """Folder of ChArUco images of one scope_id (from config calibration.scopes)."""
+    if wildcards.scope not in CALIBRATION_DIRS:
+        raise WorkflowError(f"scope {wildcards.scope!r} has no folder under calibration.scopes "
+                            f"in the config")
+    return CALIBRATION_DIRS[wildcards.scope]
+
+
+def intrinsics(scope):
+    """Calibrated intrinsics of one scope_id (output of the calibration stage)."""
+    return f"{RESULTS}/calibration/{scope}/intrinsics.json"
+
+
 def ct_volume(wildcards):
     """CT label volume of one phantom_id (absolute, from the phantom sheet)."""
     return PHANTOMS[wildcards.phantom]["ct_path"]
@@ -83,4 +96,6 @@ def ct_mesh(phantom):
 
 def all_targets(wildcards):
     """Everything the workflow builds by default; later stages add their outputs here."""
-    return [frames_table(video) for video in VIDEOS] + [ct_mesh(p) for p in PHANTOMS]
+    scopes = {v["scope_id"] for v in VIDEOS.values()}
+    return ([frames_table(video) for video in VIDEOS] + [ct_mesh(p) for p in PHANTOMS]
+            + [intrinsics(s) for s in sorted(scopes)])
