@@ -13,13 +13,20 @@ include: "workflow/rules/common.smk"
 include: "workflow/rules/frames.smk"
 include: "workflow/rules/calibration.smk"
 include: "workflow/rules/mesh.smk"
+include: "workflow/rules/reference.smk"
 
 
 localrules:
     all,
+    reference,
 
 
 rule all:
     input:
         all_targets,
     default_target: True
+
+
+rule reference:
+    input:
+        reference_targets,

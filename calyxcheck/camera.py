@@ -83,7 +83,9 @@ class Camera:
 
     @classmethod
     def load(cls, path: str | Path) -> "Camera":
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """A camera JSON, or an ``intrinsics.json`` of the calibration stage (key ``camera``)."""
+        d = json.loads(Path(path).read_text())
+        return cls.from_dict(d.get("camera", d))
 
     def to_colmap_params(self) -> list[float]:
         """COLMAP ``OPENCV`` params ``[fx, fy, cx, cy, k1, k2, p1, p2]`` (pixel centre at 0.5)."""

@@ -16,12 +16,14 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_registration import TINY, make_case, point_error_mm  # noqa: E402
 
-from calyxcheck.registration import RegistrationError, register_to_mesh, similarity_parts  # noqa: E402
+from calyxcheck.registration import (  # noqa: E402
+    RegistrationError,
+    register_to_mesh,
+    similarity_parts,
+)
 from calyxcheck.synth.anatomy import AnatomyParams  # noqa: E402
 
 logger = logging.getLogger("bench_registration")
@@ -67,10 +69,10 @@ def main() -> int:
         good = err.mean() <= args.max_error_mm and abs(scale_err) <= 0.01
         ok += good
         logger.info("seed %d: %s  error mean %.3f max %.3f mm  scale %+.3f %%  fitness %.3f  "
-                    "rmse %.3f mm  score %.3f  %d points  %.1f s", seed, "ok  " if good else "BAD ",
-                    err.mean(), err.max(), 100 * scale_err, res["fitness"],
-                    res["inlier_rmse_mm"], res["score"], res["n_points"],
-                    time.perf_counter() - t0)
+                    "rmse %.3f mm  outside %.3f  score %.3f  %d points  from %s  %.1f s", seed,
+                    "ok  " if good else "BAD ", err.mean(), err.max(), 100 * scale_err,
+                    res["fitness"], res["inlier_rmse_mm"], res["outside_fraction"], res["score"],
+                    res["n_points"], res["initialisation"], time.perf_counter() - t0)
     logger.info("%d / %d seeds registered", ok, len(seeds))
     return 0 if ok == len(seeds) else 1
 

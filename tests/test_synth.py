@@ -257,7 +257,8 @@ def test_cohort_layout_sheets_and_annotations(cohort):
         assert (cohort / v["path"]).is_file()
         assert (cohort / "ground_truth" / "poses" / f"{v['video_id']}.parquet").is_file()
     em = [v for v in videos if v["em_path"]]
-    assert len(em) == 1 and (cohort / em[0]["em_path"]).is_file()
+    assert sorted(v["video_id"] for v in em) == ["phantom-A_expert", "phantom-A_ref1"]
+    assert all((cohort / v["em_path"]).is_file() for v in em)
     import yaml
 
     cfg = yaml.safe_load((cohort / "config.yaml").read_text())

@@ -100,12 +100,22 @@ def config_of(root: Path) -> dict:
     return yaml.safe_load((root / "cohort.yaml").read_text())
 
 
+# The hand-made cohort's disc videos cannot be reconstructed, so these tests stop the DAG at the
+# stages they exercise (the tiny synthetic cohort runs the whole pipeline elsewhere).
+UNTIL = ("--until", "frames", "mesh", "calibrate")
+
+
 def snakemake(root: Path, *args: str, profile: str = "none",
-              configfiles=("cohort.yaml",)) -> subprocess.CompletedProcess:
+              configfiles=("cohort.yaml",), until=UNTIL) -> subprocess.CompletedProcess:
     cmd = [str(SNAKEMAKE), "-s", str(REPO / "Snakefile"), "-d", str(root),
            "--configfile", *(str(root / c) for c in configfiles),
-           "--workflow-profile", profile, *args]
+           "--workflow-profile", profile, *args, *until]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def plans_nothing(text: str) -> bool:
+    """A dry run that would run no job (with --until Snakemake prints an empty job table)."""
+    return "Nothing to be done" in text or re.search(r"^total\s+0$", text, re.M) is not None
 
 
 def output(proc: subprocess.CompletedProcess) -> str:
@@ -292,7 +302,7 @@ def ran(cohort):
 def test_lint_is_clean(cohort):
     env = REPO / "workflow" / "envs" / "calyxcheck.yaml"
     assert env.is_file(), f"{env} is missing: without it the rules declare no software environment"
-    proc = snakemake(cohort, "--lint")
+    proc = snakemake(cohort, "--lint", until=())
     text = output(proc)
     assert proc.returncode == 0, text
     # Clean means the congratulation and nothing else: no lints, no warnings.
@@ -318,7 +328,7 @@ def test_run_frames(ran):
 def test_dry_run_after_run_plans_nothing(ran):
     proc = snakemake(ran, "-n")
     assert proc.returncode == 0, output(proc)
-    assert "Nothing to be done" in output(proc), output(proc)
+    assert plans_nothing(output(proc)), output(proc)
 
 
 def test_changed_param_reruns_exactly_those_jobs(ran):
@@ -332,9 +342,9 @@ def test_changed_param_reruns_exactly_those_jobs(ran):
 
 
 def test_default_profile(ran):
-    proc = snakemake(ran, "-n", profile=str(REPO / "workflow" / "profiles" / "default"))
+    proc = snakemake(ran, "-n", profile=str(REPO / "profiles" / "default"))
     assert proc.returncode == 0, output(proc)
-    assert "Nothing to be done" in output(proc)
+    assert plans_nothing(output(proc))
 
 
 def test_bad_sheet_stops_before_any_job(tmp_path):

@@ -7,7 +7,7 @@ Layout under ``out``::
     phantoms.tsv                phantom_id, ct_path, calyx_table
     annotations.tsv             expert visited/missed label per (query video, calyx)
     videos/{video_id}.mp4       30 fps, mp4v
-    em/{video_id}.tsv           EM track of the expert query (tracker frame, 30 Hz, noisy)
+    em/{video_id}.tsv           EM tracks of one reference and the expert query (tracker frame, 30 Hz)
     ct/{phantom_id}.nii.gz      CT label volume (0.5 mm voxels, real affine)
     ct/{phantom_id}_calyces.tsv label -> calyx name
     calibration/{scope_id}/     ChArUco images through the scope's lens
@@ -124,8 +124,9 @@ def plan_videos(preset: Preset, phantom_ids: list[str], rng: np.random.Generator
     guidance = ["verbal", "gaze"]
     for p in phantom_ids:
         for k in (1, 2):
+            # as in the paper, one slow and one normal-speed exploration per phantom are EM-tracked
             plans.append(VideoPlan(f"{p}_ref{k}", p, "reference", "expert-1", "slow", "none",
-                                   "2026-01-05", "reference", int(rng.integers(2**31)), 0))
+                                   "2026-01-05", "reference", int(rng.integers(2**31)), 0, em=k == 1))
         plans.append(VideoPlan(f"{p}_expert", p, "query", "expert-2", "normal", "none", "2026-01-06",
                                "expert", int(rng.integers(2**31)), 0, em=True))
     trainee_rows = [(p, k) for k in range(preset.n_trainees) for p in phantom_ids]

@@ -20,7 +20,7 @@ class Phantom:
     sdf: np.ndarray           # (nx, ny, nz) float32 mm
     origin: np.ndarray        # (3,) world mm of voxel (0, 0, 0)
     voxel_mm: float
-    wall: trimesh.Trimesh     # lumen wall, world mm, normals pointing into the lumen
+    wall: trimesh.Trimesh     # lumen wall, world mm, watertight, normals pointing out of the lumen
     stones: trimesh.Trimesh   # stones in the video but not in the CT
     stone_spheres: np.ndarray  # (k, 4) centre xyz + bounding radius, mm
 

@@ -78,6 +78,69 @@ def intrinsics(scope):
     return f"{RESULTS}/calibration/{scope}/intrinsics.json"
 
 
+def references_of(phantom):
+    """video_ids of one phantom's reference videos, in sheet order."""
+    return [v for v, row in VIDEOS.items()
+            if row["phantom_id"] == phantom and row["role"] == "reference"]
+
+
+def reference_videos(wildcards):
+    return references_of(wildcards.phantom)
+
+
+def reference_frame_tables(wildcards):
+    return [frames_table(v) for v in reference_videos(wildcards)]
+
+
+def reference_masks(wildcards):
+    return [f"{RESULTS}/frames/{v}/mask.png" for v in reference_videos(wildcards)]
+
+
+def reference_image_dirs(wildcards):
+    return [f"{RESULTS}/frames/{v}/images" for v in reference_videos(wildcards)]
+
+
+def reference_intrinsics(wildcards):
+    """Intrinsics of the scope that recorded the phantom's reference videos (one scope)."""
+    scopes = sorted({VIDEOS[v]["scope_id"] for v in reference_videos(wildcards)})
+    if len(scopes) != 1:
+        raise WorkflowError(f"the reference videos of {wildcards.phantom} were recorded with "
+                            f"{len(scopes)} scopes ({', '.join(scopes)}); the reference model "
+                            f"needs one")
+    return intrinsics(scopes[0])
+
+
+def manual_registration(wildcards):
+    """The config's manual initial transform of one phantom (register.manual), or None."""
+    return config["register"]["manual"].get(wildcards.phantom)
+
+
+def reference_em_track_map(wildcards):
+    """video_id -> EM track of the phantom's EM-tracked reference videos."""
+    return {v: VIDEOS[v]["em_path"] for v in reference_videos(wildcards) if VIDEOS[v].get("em_path")}
+
+
+def reference_em_tracks(wildcards):
+    return sorted(reference_em_track_map(wildcards).values())
+
+
+def reference_gt_pose_map(wildcards):
+    """video_id -> synthetic ground-truth poses of the reference videos (when the config names
+    a ground_truth folder that has them)."""
+    if not GROUND_TRUTH_DIR:
+        return {}
+    out = {v: str(Path(GROUND_TRUTH_DIR) / "poses" / f"{v}.parquet") for v in reference_videos(wildcards)}
+    return {v: p for v, p in out.items() if Path(p).is_file()}
+
+
+def reference_gt_poses(wildcards):
+    return sorted(reference_gt_pose_map(wildcards).values())
+
+
+def accuracy_json(phantom):
+    return f"{RESULTS}/reference/{phantom}/accuracy.json"
+
+
 def ct_volume(wildcards):
     """CT label volume of one phantom_id (absolute, from the phantom sheet)."""
     return PHANTOMS[wildcards.phantom]["ct_path"]
@@ -99,3 +162,9 @@ def all_targets(wildcards):
     scopes = {v["scope_id"] for v in VIDEOS.values()}
     return ([frames_table(video) for video in VIDEOS] + [ct_mesh(p) for p in PHANTOMS]
             + [intrinsics(s) for s in sorted(scopes)])
+
+
+def reference_targets(wildcards):
+    """Stage 1 of every phantom that has reference videos (target rule ``reference``; not yet
+    part of ``all`` while its reconstruction is being made robust, see issue 3)."""
+    return [accuracy_json(p) for p in PHANTOMS if references_of(p)]

@@ -173,4 +173,193 @@ properties:
         minimum: 0
         default: 1
 
+  reconstruct:
+    description: >-
+      Stage 'reconstruct' -- each phantom's reference videos to one COLMAP model (local
+      features, keyframes, sequential + retrieval pairs, COLMAP verification and mapping with
+      the calibrated intrinsics held fixed).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      features:
+        description: Local features of the reference frames.
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          type:
+            description: Feature backend.
+            type: string
+            enum: [sift]
+            default: sift
+          max_keypoints:
+            description: Strongest keypoints kept per frame.
+            type: integer
+            minimum: 50
+            default: 1500
+          contrast_threshold:
+            description: >-
+              SIFT contrast threshold (OpenCV units). The default 0.04 of natural images finds
+              ~40 features on a realistic phantom wall; 0.01 finds several hundred.
+            type: number
+            exclusiveMinimum: 0
+            default: 0.01
+          edge_threshold:
+            description: SIFT edge threshold.
+            type: number
+            exclusiveMinimum: 0
+            default: 10.0
+          clahe_clip:
+            description: CLAHE clip limit applied before detection (0 disables it).
+            type: number
+            minimum: 0
+            default: 2.0
+          ratio:
+            description: Lowe's ratio test threshold for matching.
+            type: number
+            exclusiveMinimum: 0
+            maximum: 1
+            default: 0.85
+          mutual:
+            description: Keep only mutual nearest-neighbour matches.
+            type: boolean
+            default: true
+      min_flow_px:
+        description: >-
+          A frame becomes a keyframe when the median image motion of its matches to the last
+          keyframe reaches this many pixels (drops near-duplicates of slow videos).
+        type: number
+        minimum: 0
+        default: 4.0
+      max_keyframe_gap:
+        description: A keyframe at least every this many kept frames, whatever the motion.
+        type: integer
+        minimum: 1
+        default: 8
+      min_sharpness_rel:
+        description: >-
+          Frames whose sharpness is below this share of their video's median are not used
+          (motion-blurred frames).
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.35
+      sequential_overlap:
+        description: Pairs of each keyframe with the next n keyframes of the same video.
+        type: integer
+        minimum: 1
+        default: 6
+      retrieval_k:
+        description: Plus pairs with the n most similar keyframes (VLAD) of any reference video.
+        type: integer
+        minimum: 0
+        default: 12
+      vocabulary_size:
+        description: Visual words of the VLAD vocabulary trained on the phantom's keyframes.
+        type: integer
+        minimum: 8
+        default: 64
+      min_matches:
+        description: Matches a pair needs before geometric verification.
+        type: integer
+        minimum: 5
+        default: 15
+      min_inliers:
+        description: Two-view inliers a verified pair needs.
+        type: integer
+        minimum: 5
+        default: 15
+      ransac_px:
+        description: Essential-matrix RANSAC threshold (px) of the two-view verification.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      mapper:
+        description: COLMAP mapper.
+        type: string
+        enum: [incremental, global]
+        default: incremental
+      min_registered_fraction:
+        description: The job fails when the largest model holds fewer keyframes than this share.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.5
+      seed:
+        description: Seed of the vocabulary and the mapper.
+        type: integer
+        default: 0
+
+  register:
+    description: >-
+      Stage 'register' -- the SfM model to the CT mesh as a similarity transform: automatic
+      initialisation (scale from extents, rotation hypotheses, FPFH + RANSAC) refined by scaled
+      ICP, or a manual initial transform per phantom.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      inlier_mm:
+        description: An SfM point this close to the wall (mm) counts as an inlier.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      min_fitness:
+        description: The job fails below this fraction of SfM points on the wall.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.6
+      max_rmse_mm:
+        description: The job fails above this RMS distance (mm) of the inliers to the wall.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.5
+      max_outside_fraction:
+        description: The job fails above this fraction of SfM points clearly outside the lumen.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.15
+      use_fpfh:
+        description: Add FPFH + RANSAC global registrations to the rotation hypotheses.
+        type: boolean
+        default: true
+      refine:
+        description: Refine a manual initial transform by scaled ICP (false uses it as given).
+        type: boolean
+        default: true
+      manual:
+        description: >-
+          Manual initial transforms by phantom_id, each either `matrix` (4x4 ct_from_sfm) or
+          `landmarks` with `sfm` and `ct` lists of >= 3 corresponding points (mm in CT).
+        type: object
+        default: {}
+        additionalProperties:
+          type: object
+          additionalProperties: false
+          properties:
+            matrix:
+              description: 4x4 similarity ct_from_sfm (rows).
+              type: array
+              minItems: 4
+              maxItems: 4
+              items: {type: array, minItems: 4, maxItems: 4, items: {type: number}}
+            landmarks:
+              description: Corresponding points in the SfM model and in CT millimetres.
+              type: object
+              required: [sfm, ct]
+              properties:
+                sfm:
+                  description: Landmarks in the SfM model's frame.
+                  type: array
+                  minItems: 3
+                  items: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+                ct:
+                  description: The same landmarks in CT millimetres.
+                  type: array
+                  minItems: 3
+                  items: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+
 required: [samples, phantoms, results, calibration]

@@ -1,0 +1,306 @@
+"""Stage 'reconstruct': a phantom's reference videos -> one COLMAP model (pycolmap).
+
+Order-invariant SfM over the frames of all reference videos of one phantom, as in the paper:
+
+1. local features (:mod:`calyxcheck.features`) inside the field stop;
+2. keyframes: blurred frames and near-duplicates of slow videos are dropped (a frame is kept
+   when the median image motion of its matches to the last keyframe reaches ``min_flow_px``);
+3. pairs: sequential neighbours within each video plus global retrieval (VLAD on the phantom's
+   own vocabulary, :mod:`calyxcheck.retrieval`) across all keyframes — sequential pairs alone
+   split the map and drift, retrieval closes the loops;
+4. matches and their essential-matrix inliers (OpenCV USAC) written into a COLMAP database;
+5. incremental (or global) mapping with the calibrated intrinsics held fixed; the largest model
+   is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2  # before pycolmap (see environment-notes.md)
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .camera import Camera
+from .features import Features, descriptors_to_uint8, make_extractor, match, verify_pair
+from .io import atomic_write_parquet
+from .retrieval import Vocabulary, top_k
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONF = {
+    "features": {},                 # see calyxcheck.features.DEFAULT_CONF
+    "min_flow_px": 4.0,             # keyframe when the median motion since the last one reaches this
+    "max_keyframe_gap": 8,          # ... or after this many frames whatever the motion
+    "min_sharpness_rel": 0.35,      # drop frames sharper than this share of the video's median only
+    "sequential_overlap": 6,        # pairs with the next n keyframes of the same video
+    "retrieval_k": 12,              # plus the n most similar keyframes of any reference video
+    "vocabulary_size": 64,
+    "min_matches": 15,              # matches written for a pair before verification
+    "min_inliers": 15,              # two-view inliers for a verified pair
+    "ransac_px": 1.0,               # essential-matrix RANSAC threshold, px
+    "mapper": "incremental",        # incremental | global
+    "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model
+    "seed": 0,
+    "num_threads": -1,              # COLMAP threads (-1: all cores)
+}
+
+
+class ReconstructionError(RuntimeError):
+    """The reference SfM failed or registered too few frames."""
+
+
+@dataclass
+class FrameSet:
+    """The frames of one reference video, as the frames stage wrote them."""
+
+    video_id: str
+    image_dir: Path      # folder of frame images
+    table: Path          # frames.parquet
+    mask: Path           # mask.png (255 inside the field stop)
+
+
+def make_conf(conf: dict | None) -> dict:
+    out = dict(DEFAULT_CONF)
+    for k, v in (conf or {}).items():
+        if k not in out:
+            raise ValueError(f"unknown reconstruct option {k!r}; known: {sorted(out)}")
+        out[k] = v
+    if out["mapper"] not in ("incremental", "global"):
+        raise ValueError(f"reconstruct.mapper must be 'incremental' or 'global', not {out['mapper']!r}")
+    return out
+
+
+def feature_mask(mask_path: Path, erode_px: int = 4) -> np.ndarray:
+    """(h, w) uint8 mask for detection: the field stop eroded so its rim yields no features."""
+    m = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise ReconstructionError(f"{mask_path}: cannot read the field-stop mask")
+    return cv2.erode((m > 127).astype(np.uint8) * 255, np.ones((2 * erode_px + 1,) * 2, np.uint8))
+
+
+def select_keyframes(fs: FrameSet, extractor, conf: dict) -> list[tuple[str, int, Features]]:
+    """Features of the keyframes of one video: [(image name relative to the frames root,
+    source frame index, features)], in video order."""
+    table = pq.read_table(fs.table)
+    frames = table["frame"].to_numpy()
+    files = table["file"].to_pylist()
+    sharp = table["sharpness"].to_numpy()
+    mask = feature_mask(fs.mask)
+    cut = conf["min_sharpness_rel"] * float(np.median(sharp))
+    out: list[tuple[str, int, Features]] = []
+    last: Features | None = None
+    since = 0
+    rel = Path(fs.image_dir).parent.name + "/" + Path(fs.image_dir).name
+    for frame, name, s in zip(frames, files, sharp):
+        since += 1
+        if s < cut:
+            continue
+        grey = cv2.imread(str(Path(fs.image_dir) / name), cv2.IMREAD_GRAYSCALE)
+        if grey is None:
+            raise ReconstructionError(f"{Path(fs.image_dir) / name}: cannot read frame image")
+        f = extractor(grey, mask)
+        if len(f) < 20:
+            continue
+        keep = last is None or since >= conf["max_keyframe_gap"]
+        if not keep:
+            m = match(last.descriptors, f.descriptors)
+            if len(m) < 30:
+                keep = True  # the view changed a lot: keep it so the chain is not broken
+            else:
+                flow = np.linalg.norm(last.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
+                keep = float(np.median(flow)) >= conf["min_flow_px"]
+        if keep:
+            out.append((f"{rel}/{name}", int(frame), f))
+            last, since = f, 0
+    log.info("%s: %d keyframes of %d frames (median %d features)", fs.video_id, len(out), len(frames),
+             int(np.median([len(f) for _, _, f in out])) if out else 0)
+    return out
+
+
+def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[int, int]]:
+    """Sequential pairs within each video plus retrieval pairs; (i, j) with i < j, unique.
+
+    videos : (n,) video id per keyframe, in video order; vlad : (n, D) global descriptors.
+    """
+    n = len(videos)
+    pairs: set[tuple[int, int]] = set()
+    vid = np.asarray(videos)
+    for i in range(n):
+        for j in range(i + 1, min(n, i + 1 + conf["sequential_overlap"])):
+            if vid[j] == vid[i]:
+                pairs.add((i, j))
+    if conf["retrieval_k"] > 0 and n > 1:
+        idx = np.arange(n)
+        near = (vid[:, None] == vid[None, :]) & (np.abs(idx[:, None] - idx[None, :]) <= conf["sequential_overlap"])
+        for i, row in enumerate(top_k(vlad, vlad, conf["retrieval_k"], exclude=near)):
+            for j in row:
+                pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)
+
+
+def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, out_dir: Path,
+                conf: dict | None = None) -> dict:
+    """Build the reference model of one phantom.
+
+    Parameters
+    ----------
+    frame_sets : the phantom's reference videos.
+    camera : calibrated intrinsics (held fixed in bundle adjustment).
+    frames_root : folder the image names are relative to (``{results}/frames``).
+    out_dir : receives ``database.db``, ``sfm/`` (the largest model, COLMAP binary),
+        ``keyframes.parquet`` and ``reconstruction.json``.
+
+    Returns the summary written to ``reconstruction.json``; raises ReconstructionError when the
+    largest model holds fewer than ``min_registered_fraction`` of the keyframes.
+    """
+    import pycolmap
+
+    conf = make_conf(conf)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    extractor = make_extractor(conf["features"])
+    keyframes: list[tuple[str, int, Features]] = []
+    videos: list[str] = []
+    for fs in frame_sets:
+        kf = select_keyframes(fs, extractor, conf)
+        keyframes += kf
+        videos += [fs.video_id] * len(kf)
+    if len(keyframes) < 10:
+        raise ReconstructionError(f"only {len(keyframes)} usable keyframes in "
+                                  f"{', '.join(f.video_id for f in frame_sets)}")
+    timings["features_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    vocab = Vocabulary.train([f.descriptors for _, _, f in keyframes], k=conf["vocabulary_size"],
+                             seed=conf["seed"])
+    vlad = np.stack([vocab.vlad(f.descriptors) for _, _, f in keyframes])
+    pairs = make_pairs(videos, conf, vlad)
+    timings["retrieval_s"] = time.perf_counter() - t
+    log.info("%d keyframes, %d pairs", len(keyframes), len(pairs))
+
+    # database: one camera with the calibrated OPENCV parameters, one image per keyframe
+    t = time.perf_counter()
+    db_path = out_dir / "database.db"
+    db_path.unlink(missing_ok=True)
+    pycolmap.Database.open(db_path).close()  # import_images wants an existing database
+    names = [name for name, _, _ in keyframes]
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "OPENCV"
+    reader.camera_params = ",".join(f"{p:.10g}" for p in camera.to_colmap_params())
+    pycolmap.import_images(db_path, frames_root, pycolmap.CameraMode.SINGLE, names, reader)
+    db = pycolmap.Database.open(db_path)
+    ids = {img.name: img.image_id for img in db.read_all_images()}
+    missing = [n for n in names if n not in ids]
+    if missing:
+        raise ReconstructionError(f"COLMAP did not import {len(missing)} images, e.g. {missing[0]}")
+    for name, _, f in keyframes:
+        kp = np.concatenate([f.keypoints + 0.5, f.scales[:, None], np.zeros((len(f), 1), np.float32)],
+                            axis=1).astype(np.float32)
+        db.write_keypoints(ids[name], kp)
+        db.write_descriptors(ids[name], pycolmap.FeatureDescriptors(
+            pycolmap.FeatureExtractorType.SIFT, descriptors_to_uint8(f.descriptors)))
+    fconf = extractor.conf
+    n_verified = 0
+    for k, (i, j) in enumerate(pairs):
+        fi, fj = keyframes[i][2], keyframes[j][2]
+        m = match(fi.descriptors, fj.descriptors, fconf["ratio"], fconf["mutual"])
+        if len(m) >= conf["min_matches"]:
+            id1, id2 = ids[names[i]], ids[names[j]]
+            db.write_matches(id1, id2, m.astype(np.uint32))
+            # OpenCV's USAC essential-matrix RANSAC on undistorted points, ~10x faster here than
+            # COLMAP's verification; COLMAP's mappers read the inliers and E from the database
+            inl, E, R_rel, t_rel = verify_pair(fi.keypoints, fj.keypoints, m, camera, conf["ransac_px"])
+            if inl.sum() >= conf["min_inliers"]:
+                db.write_two_view_geometry(id1, id2, pycolmap.TwoViewGeometry(
+                    config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
+                    cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(R_rel), t_rel),
+                    inlier_matches=m[inl].astype(np.uint32)))
+                n_verified += 1
+        if (k + 1) % max(1, len(pairs) // 10) == 0:
+            log.info("matched and verified %d/%d pairs (%d verified)", k + 1, len(pairs), n_verified)
+    db.close()
+    timings["matching_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    tmp = out_dir / "sfm_models"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    models = _map(pycolmap, db_path, frames_root, tmp, conf)
+    timings["mapping_s"] = time.perf_counter() - t
+    if not models:
+        raise ReconstructionError(f"COLMAP reconstructed no model from {len(keyframes)} keyframes "
+                                  f"({n_verified} verified pairs)")
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    sfm_dir = out_dir / "sfm"
+    shutil.rmtree(sfm_dir, ignore_errors=True)
+    sfm_dir.mkdir()
+    best.write(sfm_dir)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+    registered = {img.name for img in best.images.values() if img.has_pose}
+    tab = pa.table({
+        "video_id": videos,
+        "frame": [fr for _, fr, _ in keyframes],
+        "name": names,
+        "image_id": [int(ids[n]) for n in names],
+        "n_features": [len(f) for _, _, f in keyframes],
+        "registered": [n in registered for n in names],
+    })
+    atomic_write_parquet(tab, out_dir / "keyframes.parquet")
+    frac = len(registered) / len(keyframes)
+    summary = {
+        "n_keyframes": len(keyframes),
+        "n_pairs": len(pairs),
+        "n_verified_pairs": n_verified,
+        "n_models": len(models),
+        "n_registered": len(registered),
+        "registered_fraction": frac,
+        "n_points": int(best.num_points3D()),
+        "reprojection_px": float(best.compute_mean_reprojection_error()),
+        "per_video_registered": {v: float(np.mean([n in registered for n, vv in zip(names, videos) if vv == v]))
+                                 for v in dict.fromkeys(videos)},
+        "timings_s": {k: round(v, 2) for k, v in timings.items()},
+        "conf": conf,
+    }
+    (out_dir / "reconstruction.json").write_text(json.dumps(summary, indent=2))
+    log.info("largest model: %d/%d keyframes (%.1f %%), %d points, %.2f px; %s", len(registered),
+             len(keyframes), 100 * frac, summary["n_points"], summary["reprojection_px"], summary["timings_s"])
+    if frac < conf["min_registered_fraction"]:
+        raise ReconstructionError(
+            f"only {100 * frac:.0f} % of {len(keyframes)} keyframes registered in the largest model "
+            f"(minimum {100 * conf['min_registered_fraction']:.0f} %); the reference videos may be too "
+            f"blurred or too fast, or need more pairs (reconstruct.retrieval_k)")
+    return summary
+
+
+def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict) -> dict:
+    if conf["mapper"] == "global":
+        opts = pycolmap.GlobalPipelineOptions()
+        return pycolmap.global_mapping(db_path, image_root, out, opts)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    opts.multiple_models = True
+    opts.random_seed = int(conf["seed"])
+    opts.min_model_size = 10
+    opts.num_threads = int(conf["num_threads"])
+    return pycolmap.incremental_mapping(db_path, image_root, out, opts)
+
+
+def main(videos: list[str], tables: list[str], masks: list[str], image_dirs: list[str],
+         intrinsics: str, frames_root: str, out_dir: str, conf: dict, threads: int = 1) -> dict:
+    """Workflow entry: the frames stage's outputs of each reference video -> the model."""
+    cv2.setNumThreads(threads)
+    sets = [FrameSet(v, Path(d), Path(t), Path(m)) for v, t, m, d in zip(videos, tables, masks, image_dirs)]
+    return reconstruct(sets, Camera.load(intrinsics), Path(frames_root), Path(out_dir),
+                       dict(conf, num_threads=threads))

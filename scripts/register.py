@@ -1,0 +1,16 @@
+"""Snakemake script of rule ``register``: SfM model -> similarity to the CT mesh, model in mm."""
+
+from calyxcheck.io import run_logged
+from calyxcheck.reference import register_main
+
+run_logged(
+    snakemake.log[0],  # noqa: F821 (injected by Snakemake)
+    f"register {snakemake.wildcards.phantom}",  # noqa: F821
+    register_main,
+    snakemake.input.model,  # noqa: F821
+    snakemake.input.mesh,  # noqa: F821
+    snakemake.output.registration,  # noqa: F821
+    snakemake.output.model,  # noqa: F821
+    conf=snakemake.params.conf,  # noqa: F821
+    manual=snakemake.params.manual,  # noqa: F821
+)

@@ -1,0 +1,174 @@
+"""Local features, two-view verification, VLAD retrieval and the reference SfM, on rendered
+frames of a synthetic phantom with known poses."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from calyxcheck.camera import Camera, camera_center
+from calyxcheck.features import make_extractor, match, verify_pair
+from calyxcheck.reconstruction import FrameSet, ReconstructionError, make_pairs, reconstruct
+from calyxcheck.registration import apply_similarity, umeyama
+from calyxcheck.retrieval import Vocabulary, top_k
+from calyxcheck.synth.anatomy import AnatomyParams
+from calyxcheck.synth.phantom import build_phantom
+from calyxcheck.synth.render import Scene, render_frame
+from calyxcheck.synth.texture import WallTexture
+from calyxcheck.synth.trajectory import generate_trajectory
+
+CAM = Camera.endoscope(256)
+
+
+@pytest.fixture(scope="module")
+def world():
+    ph = build_phantom(11, AnatomyParams(n_minor=(4, 4), n_major=(2, 2)))
+    lo, hi = ph.anatomy.bbox()
+    scene = Scene(ph.wall, ph.stones, WallTexture.bake(11, lo, hi))
+    tr = generate_trajectory(ph, "reference", np.random.default_rng(11), speed_scale=1.0)
+    return ph, scene, tr
+
+
+def _render(scene, tr, i):
+    fr = render_frame(scene, CAM, tr.R[i], tr.t[i], np.random.default_rng(i),
+                      prev_pose=(tr.R[i - 1], tr.t[i - 1]))
+    return fr.image
+
+
+@pytest.fixture(scope="module")
+def mask():
+    return cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
+
+
+def _angle_deg(R):
+    return np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+def _transit_pairs(tr, gap: int, n: int) -> list[int]:
+    """Frames i where the camera translates >= 1.5 mm and turns < 10° by frame i + gap (the
+    sweeps inside cups are rotation-dominated and leave the essential matrix ill-posed)."""
+    c = tr.position_mm
+    ok = []
+    for i in range(50, tr.n_frames - gap - 1, 7):
+        turn = np.degrees(np.arccos(np.clip(tr.R[i, 2] @ tr.R[i + gap, 2], -1, 1)))
+        if np.linalg.norm(c[i + gap] - c[i]) >= 1.5 and turn < 10:
+            ok.append(i)
+    return [ok[k] for k in np.linspace(0, len(ok) - 1, n).astype(int)]
+
+
+def test_verified_relative_pose_matches_ground_truth(world, mask):
+    _, scene, tr = world
+    ex = make_extractor({})
+    errors = []
+    for i in _transit_pairs(tr, 6, 4):
+        j = i + 6
+        f1 = ex(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask)
+        f2 = ex(cv2.cvtColor(_render(scene, tr, j), cv2.COLOR_BGR2GRAY), mask)
+        m = match(f1.descriptors, f2.descriptors)
+        inl, E, R, t = verify_pair(f1.keypoints, f2.keypoints, m, CAM)
+        assert inl.sum() >= 40, f"only {inl.sum()} inliers of {len(m)} matches"
+        R_gt = tr.R[j] @ tr.R[i].T
+        t_gt = tr.t[j] - R_gt @ tr.t[i]
+        rot_err = _angle_deg(R @ R_gt.T)
+        dir_err = np.degrees(np.arccos(np.clip(t @ t_gt / np.linalg.norm(t_gt), -1, 1)))
+        errors.append((rot_err, dir_err))
+    print(errors)
+    assert max(r for r, _ in errors) < 1.0, errors
+    assert max(d for _, d in errors) < 10.0, errors
+
+
+def test_match_is_mutual_and_respects_the_ratio():
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((300, 128)).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    perm = rng.permutation(300)
+    b = a[perm] + 0.01 * rng.standard_normal((300, 128)).astype(np.float32)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    m = match(a, b)
+    assert len(m) == 300 and np.all(perm[m[:, 1]] == m[:, 0])
+    # a duplicate descriptor makes its match ambiguous: the ratio test drops it
+    b2 = np.concatenate([b, b[:1]])
+    assert len(match(a, b2)) == 299
+
+
+def test_vlad_retrieves_temporal_neighbours(world, mask):
+    _, scene, tr = world
+    ex = make_extractor({})
+    idx = list(range(150, 1200, 60))
+    feats = [ex(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask) for i in idx]
+    feats_near = [ex(cv2.cvtColor(_render(scene, tr, i + 4), cv2.COLOR_BGR2GRAY), mask) for i in idx]
+    vocab = Vocabulary.train([f.descriptors for f in feats + feats_near], k=32)
+    db = np.stack([vocab.vlad(f.descriptors) for f in feats])
+    q = np.stack([vocab.vlad(f.descriptors) for f in feats_near])
+    hits = top_k(q, db, 1)[:, 0]
+    assert np.mean(hits == np.arange(len(idx))) >= 0.8
+
+
+def test_pairs_are_sequential_within_videos_plus_retrieval():
+    videos = ["a"] * 5 + ["b"] * 5
+    rng = np.random.default_rng(0)
+    vlad = rng.standard_normal((10, 16)).astype(np.float32)
+    vlad[9] = vlad[0] + 0.01  # b's last keyframe looks like a's first
+    vlad /= np.linalg.norm(vlad, axis=1, keepdims=True)
+    seq = make_pairs(videos, {"sequential_overlap": 2, "retrieval_k": 0}, vlad)
+    assert seq == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (2, 4), (3, 4),
+                   (5, 6), (5, 7), (6, 7), (6, 8), (7, 8), (7, 9), (8, 9)]
+    both = make_pairs(videos, {"sequential_overlap": 2, "retrieval_k": 1}, vlad)
+    assert set(seq) < set(both) and (0, 9) in both
+    assert all(i < j for i, j in both) and len(set(both)) == len(both)
+
+
+def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):
+    img_dir = tmp_path / "frames" / name / "images"
+    img_dir.mkdir(parents=True)
+    files = []
+    for i in frames:
+        f = f"{i:06d}.jpg"
+        cv2.imwrite(str(img_dir / f), _render(scene, tr, i), [cv2.IMWRITE_JPEG_QUALITY, 95])
+        files.append(f)
+    tab = pa.table({"frame": np.array(frames, np.int64), "t_s": np.array(frames) / 30.0, "file": files,
+                    "sharpness": np.full(len(frames), 100.0), "brightness": np.full(len(frames), 100.0)})
+    pq.write_table(tab, tmp_path / "frames" / name / "frames.parquet")
+    cv2.imwrite(str(tmp_path / "frames" / name / "mask.png"), CAM.field_mask().astype(np.uint8) * 255)
+    return FrameSet(name, img_dir, tmp_path / "frames" / name / "frames.parquet",
+                    tmp_path / "frames" / name / "mask.png")
+
+
+def test_reference_sfm_recovers_the_trajectory(world, tmp_path):
+    """A stretch of a slow reference video: every keyframe registers and the camera centres,
+    aligned by a similarity, lie within 0.3 mm of the ground truth."""
+    _, scene, tr = world
+    frames = list(range(300, 420, 2))
+    fs = _write_video_frames(tmp_path, scene, tr, frames)
+    summary = reconstruct([fs], CAM, tmp_path / "frames", tmp_path / "ref",
+                          {"retrieval_k": 5, "min_flow_px": 0.0, "num_threads": 2})
+    assert summary["registered_fraction"] >= 0.9, summary
+    assert summary["reprojection_px"] < 1.0
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(tmp_path / "ref" / "sfm")
+    kf = {r["name"]: r["frame"] for r in pq.read_table(tmp_path / "ref" / "keyframes.parquet").to_pylist()}
+    est, gt = [], []
+    for img in rec.images.values():
+        if img.has_pose:
+            est.append(img.projection_center())
+            f = kf[img.name]
+            gt.append(camera_center(tr.R[f], tr.t[f]))
+    est, gt = np.array(est), np.array(gt)
+    T = umeyama(est, gt, with_scale=True)
+    err = np.linalg.norm(apply_similarity(T, est) - gt, axis=1)
+    assert np.mean(err) < 0.3 and np.max(err) < 1.0, (np.mean(err), np.max(err))
+
+
+def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
+    _, scene, tr = world
+    # two unrelated stretches of video: at most one of them can be in the largest model
+    frames = list(range(300, 340, 2)) + list(range(1000, 1040, 2))
+    fs = _write_video_frames(tmp_path, scene, tr, frames)
+    with pytest.raises(ReconstructionError, match="registered"):
+        reconstruct([fs], CAM, tmp_path / "frames", tmp_path / "ref",
+                    {"retrieval_k": 0, "min_flow_px": 0.0, "min_registered_fraction": 0.8,
+                     "num_threads": 2})

@@ -1,0 +1,82 @@
+# Stage 'reference' (paper's stage 1): each phantom's reference videos -> a COLMAP model
+# (reconstruct), registered to the CT mesh as a similarity transform (register), and its
+# accuracy against the CT and, where they exist, EM tracks and ground-truth poses (accuracy).
+# See calyxcheck/reconstruction.py, calyxcheck/registration.py and calyxcheck/accuracy.py.
+
+
+rule reconstruct:
+    input:
+        tables=reference_frame_tables,
+        masks=reference_masks,
+        images=reference_image_dirs,
+        intrinsics=reference_intrinsics,
+    output:
+        model=directory(f"{RESULTS}/reference/{{phantom}}/sfm"),
+        database=f"{RESULTS}/reference/{{phantom}}/database.db",
+        keyframes=f"{RESULTS}/reference/{{phantom}}/keyframes.parquet",
+        summary=f"{RESULTS}/reference/{{phantom}}/reconstruction.json",
+    log:
+        f"{RESULTS}/logs/reconstruct/{{phantom}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/reconstruct/{{phantom}}.tsv"
+    params:
+        videos=reference_videos,
+        frames_root=f"{RESULTS}/frames",
+        conf=config["reconstruct"],
+    threads: 2
+    resources:
+        mem_mb=6000,
+        runtime=60,
+    conda:
+        CONDA_ENV
+    script:
+        str(SCRIPTS / "reconstruct.py")
+
+
+rule register:
+    input:
+        model=f"{RESULTS}/reference/{{phantom}}/sfm",
+        mesh=f"{RESULTS}/reference/{{phantom}}/ct_mesh.ply",
+    output:
+        registration=f"{RESULTS}/reference/{{phantom}}/registration.json",
+        model=directory(f"{RESULTS}/reference/{{phantom}}/sfm_ct"),
+    log:
+        f"{RESULTS}/logs/register/{{phantom}}.log",
+    benchmark:
+        f"{RESULTS}/benchmarks/register/{{phantom}}.tsv"
+    params:
+        conf={k: v for k, v in config["register"].items() if k != "manual"},
+        manual=manual_registration,
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=30,
+    conda:
+        CONDA_ENV
+    script:
+        str(SCRIPTS / "register.py")
+
+
+rule accuracy:
+    input:
+        model=f"{RESULTS}/reference/{{phantom}}/sfm_ct",
+        mesh=f"{RESULTS}/reference/{{phantom}}/ct_mesh.ply",
+        summary=f"{RESULTS}/reference/{{phantom}}/reconstruction.json",
+        keyframes=f"{RESULTS}/reference/{{phantom}}/keyframes.parquet",
+        em=reference_em_tracks,
+        gt=reference_gt_poses,
+    output:
+        accuracy=f"{RESULTS}/reference/{{phantom}}/accuracy.json",
+    log:
+        f"{RESULTS}/logs/accuracy/{{phantom}}.log",
+    params:
+        em=reference_em_track_map,
+        gt=reference_gt_pose_map,
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    conda:
+        CONDA_ENV
+    script:
+        str(SCRIPTS / "accuracy.py")
