@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .io import merge_conf
+
 DEFAULT_CONF = {
     "type": "sift",
     "max_keypoints": 1500,          # strongest responses kept per image
@@ -45,12 +47,8 @@ class Features:
 
 
 def make_conf(conf: dict | None) -> dict:
-    """DEFAULT_CONF updated with ``conf``; unknown keys are an error (typos must not pass)."""
-    out = dict(DEFAULT_CONF)
-    for k, v in (conf or {}).items():
-        if k not in out:
-            raise ValueError(f"unknown feature option {k!r}; known: {sorted(out)}")
-        out[k] = v
+    """DEFAULT_CONF updated with ``conf``; unknown keys and feature types are an error."""
+    out = merge_conf(DEFAULT_CONF, conf, "feature")
     if out["type"] != "sift":
         raise ValueError(f"feature type {out['type']!r} is not available (only 'sift' so far)")
     return out

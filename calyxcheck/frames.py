@@ -124,6 +124,19 @@ def _grey(frame: np.ndarray) -> np.ndarray:
     return frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
 
 
+def _strided_frames(cap: cv2.VideoCapture, video_path: Path, stride: int, start: int = 0):
+    """Yield ``(count, frame)`` for every source frame: ``count`` runs from ``start``; ``frame``
+    is decoded only for every ``stride``-th frame (from the first) and None for the others, so
+    callers can count the whole video while decoding a fraction of it."""
+    for n, _ in enumerate(iter(cap.grab, False)):
+        frame = None
+        if n % stride == 0:
+            ok, frame = cap.retrieve()
+            if not ok or frame is None:
+                raise VideoError(f"{video_path}: frame {n} could not be decoded")
+        yield n + start, frame
+
+
 def _scan(video_path: Path, stride: int, threads: int):
     """First pass: count frames, read fps and size, and take the per-pixel maximum.
 
@@ -140,20 +153,17 @@ def _scan(video_path: Path, stride: int, threads: int):
         fps = float(cap.get(cv2.CAP_PROP_FPS))
         peak = None
         n = 0
-        while cap.grab():
-            if n % stride == 0:
-                ok, frame = cap.retrieve()
-                if not ok or frame is None:
-                    raise VideoError(f"{video_path}: frame {n} could not be decoded")
-                grey = cv2.medianBlur(_grey(frame), 3)
-                if peak is None:
-                    peak = grey.copy()
-                elif grey.shape != peak.shape:
-                    raise VideoError(f"{video_path}: frame {n} is {grey.shape[1]}x{grey.shape[0]} px, "
-                                     f"earlier frames {peak.shape[1]}x{peak.shape[0]} px")
-                else:
-                    np.maximum(peak, grey, out=peak)
-            n += 1
+        for n, frame in _strided_frames(cap, video_path, stride, start=1):
+            if frame is None:
+                continue
+            grey = cv2.medianBlur(_grey(frame), 3)
+            if peak is None:
+                peak = grey.copy()
+            elif grey.shape != peak.shape:
+                raise VideoError(f"{video_path}: frame {n - 1} is {grey.shape[1]}x{grey.shape[0]} "
+                                 f"px, earlier frames {peak.shape[1]}x{peak.shape[0]} px")
+            else:
+                np.maximum(peak, grey, out=peak)
         reported = cap.get(cv2.CAP_PROP_FRAME_COUNT)
     finally:
         cap.release()
@@ -425,21 +435,18 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
     cap = _open(video_path, threads)
     try:
         i = 0
-        while cap.grab():
-            if i % stride == 0:
-                ok, frame = cap.retrieve()
-                if not ok or frame is None:
-                    raise VideoError(f"{video_path}: frame {i} could not be decoded")
-                name = f"{i:06d}.{image_format}"
+        for i, frame in _strided_frames(cap, video_path, stride, start=1):
+            if frame is not None:
+                index = i - 1
+                name = f"{index:06d}.{image_format}"
                 if not cv2.imwrite(str(out_dir / name), frame, params):
                     raise OSError(f"{out_dir / name}: OpenCV could not write the frame image")
                 s, b = _quality(_grey(frame), inner)
-                frames.append(i)
-                times.append(i / fps)
+                frames.append(index)
+                times.append(index / fps)
                 files.append(name)
                 sharpness.append(s)
                 brightness.append(b)
-            i += 1
             if i % report_every == 0:
                 logger.info("%s: %d/%d source frames (%.0f %%), %d kept", video_path.name, i,
                             n_frames, 100.0 * i / n_frames, len(frames))

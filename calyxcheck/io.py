@@ -180,3 +180,14 @@ def run_logged(log_path: str | os.PathLike, what: str, func, *args, **kwargs):
     except Exception:
         logging.getLogger("calyxcheck.rule").exception("%s failed", what)
         raise
+
+
+def merge_conf(defaults: dict, conf: dict | None, what: str) -> dict:
+    """``defaults`` updated with ``conf``; an unknown key is an error (a typo must not pass
+    silently as a default). ``what`` names the settings in the message."""
+    conf = dict(conf or {})
+    unknown = sorted(set(conf) - set(defaults))
+    if unknown:
+        raise ValueError(f"unknown {what} settings: {', '.join(unknown)} "
+                         f"(known: {', '.join(sorted(defaults))})")
+    return {**defaults, **conf}

@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from .camera import Camera
 from .features import Features, descriptors_to_uint8, make_extractor, match, verify_pair
-from .io import atomic_write_parquet
+from .io import atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
 
 log = logging.getLogger(__name__)
@@ -67,11 +67,7 @@ class FrameSet:
 
 
 def make_conf(conf: dict | None) -> dict:
-    out = dict(DEFAULT_CONF)
-    for k, v in (conf or {}).items():
-        if k not in out:
-            raise ValueError(f"unknown reconstruct option {k!r}; known: {sorted(out)}")
-        out[k] = v
+    out = merge_conf(DEFAULT_CONF, conf, "reconstruct")
     if out["mapper"] not in ("incremental", "global"):
         raise ValueError(f"reconstruct.mapper must be 'incremental' or 'global', not {out['mapper']!r}")
     return out

@@ -45,6 +45,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
+from .io import merge_conf
+
 logger = logging.getLogger(__name__)
 
 DEFAULT_CONF = {
@@ -556,7 +558,7 @@ def register_to_mesh(points_sfm: np.ndarray, mesh_vertices: np.ndarray, mesh_fac
         Malformed inputs or configuration.
     """
     t_start = time.perf_counter()
-    conf = _merge_conf(conf)
+    conf = merge_conf(DEFAULT_CONF, conf, "registration")
     points = np.asarray(points_sfm, float)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 10:
         raise ValueError(f"points_sfm must be (n, 3) with n >= 10, got {points.shape}")
@@ -625,12 +627,3 @@ def register_to_mesh(points_sfm: np.ndarray, mesh_vertices: np.ndarray, mesh_fac
             f"of points more than {conf['outside_margin_mm']} mm outside the lumen (need <= "
             f"{conf['max_outside_fraction']}), scale {scale:.5g}")
     return out
-
-
-def _merge_conf(conf: dict | None) -> dict:
-    conf = dict(conf or {})
-    unknown = sorted(set(conf) - set(DEFAULT_CONF))
-    if unknown:
-        raise ValueError(f"unknown registration settings: {', '.join(unknown)} "
-                         f"(known: {', '.join(DEFAULT_CONF)})")
-    return {**DEFAULT_CONF, **conf}
