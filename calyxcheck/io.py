@@ -168,13 +168,20 @@ def run_logged(log_path: str | os.PathLike, what: str, func, *args, **kwargs):
     """Run ``func(*args, **kwargs)`` with logging sent to ``log_path``; log any failure there.
 
     The Snakemake scripts are three lines around this: the job's log file gets the library's
-    progress messages and, on failure, the traceback, while the exception still propagates so
-    that Snakemake marks the job failed and removes its partial outputs.
+    progress messages, whatever compiled libraries print to stderr, and, on failure, the
+    traceback, while the exception still propagates so that Snakemake marks the job failed and
+    removes its partial outputs (like ``2> {log}`` in a shell rule).
     """
     import logging
 
-    logging.basicConfig(filename=str(log_path), filemode="w", level=logging.INFO,
+    open(log_path, "w").close()
+    # both handles append, so Python's records and the C++ libraries' stderr (COLMAP's mapper
+    # progress) interleave in the job's log instead of overwriting each other
+    logging.basicConfig(filename=str(log_path), filemode="a", level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
+    stderr_fd = os.open(log_path, os.O_WRONLY | os.O_APPEND)
+    os.dup2(stderr_fd, 2)
+    os.close(stderr_fd)
     try:
         return func(*args, **kwargs)
     except Exception:
