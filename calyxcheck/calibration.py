@@ -6,10 +6,7 @@ model with ``k3`` held at 0, so the same numbers are COLMAP's ``OPENCV`` camera 
 
 from __future__ import annotations
 
-import json
 import logging
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +14,7 @@ import cv2
 import numpy as np
 
 from calyxcheck.camera import Camera
+from calyxcheck.io import atomic_write_json
 
 logger = logging.getLogger(__name__)
 
@@ -388,17 +386,7 @@ def write_intrinsics(path: str | Path, camera: Camera, report: dict) -> None:
            "image_size": [camera.width, camera.height], "rms_px": report["rms_px"],
            "n_views_used": report["n_views_used"], "n_images": report.get("n_images"),
            "views": report.get("views", [])}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_json(path, doc)
     logger.info("wrote intrinsics to %s", path)
 
 

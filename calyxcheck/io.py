@@ -198,3 +198,16 @@ def merge_conf(defaults: dict, conf: dict | None, what: str) -> dict:
         raise ValueError(f"unknown {what} settings: {', '.join(unknown)} "
                          f"(known: {', '.join(sorted(defaults))})")
     return {**defaults, **conf}
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> Path:
+    """Write ``obj`` as indented JSON to ``path`` through :func:`atomic_path` (flushed to disk
+    before the rename), so a reader never sees a half-written file."""
+    import json
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(obj, fh, indent=2)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return Path(path)

@@ -15,7 +15,6 @@ Order-invariant SfM over the frames of all reference videos of one phantom, as i
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import time
@@ -29,7 +28,7 @@ import pyarrow.parquet as pq
 
 from .camera import Camera
 from .features import Features, descriptors_to_uint8, make_extractor, match, verify_pair
-from .io import atomic_write_parquet, merge_conf
+from .io import atomic_write_json, atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
 
 log = logging.getLogger(__name__)
@@ -267,7 +266,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
         "conf": conf,
     }
-    (out_dir / "reconstruction.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(out_dir / "reconstruction.json", summary)
     log.info("largest model: %d/%d keyframes (%.1f %%), %d points, %.2f px; %s", len(registered),
              len(keyframes), 100 * frac, summary["n_points"], summary["reprojection_px"], summary["timings_s"])
     if frac < conf["min_registered_fraction"]:

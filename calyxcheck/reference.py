@@ -20,6 +20,7 @@ import trimesh
 
 from .accuracy import em_pose_error, pose_error, reconstruction_accuracy
 from .camera import camera_center, qt_to_pose
+from .io import atomic_write_json
 from .registration import register_to_mesh, similarity_parts
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,7 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     shutil.rmtree(out_model, ignore_errors=True)
     out_model.mkdir(parents=True)
     rec.write(out_model)
-    Path(out_json).write_text(json.dumps(result, indent=2))
+    atomic_write_json(out_json, result)
     log.info("registered %d points: scale %.4f, fitness %.3f, RMSE %.3f mm (%s)", len(pts), scale,
              result["fitness"], result["inlier_rmse_mm"], result["method"])
     return result
@@ -144,7 +145,7 @@ def accuracy_main(model_ct: str, mesh_ply: str, reconstruction_json: str, keyfra
             out["gt_pose_error_mean_mm"] = e["mean_mm"]
             out["gt_pose_error_median_mm"] = e["median_mm"]
             out["gt_pose_error_p90_mm"] = e["p90_mm"]
-    Path(out_json).write_text(json.dumps(out, indent=2))
+    atomic_write_json(out_json, out)
     log.info("accuracy: %s", {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()
                               if not isinstance(v, dict)})
     return out
