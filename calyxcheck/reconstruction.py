@@ -45,6 +45,12 @@ DEFAULT_CONF = {
     "min_inliers": 15,              # two-view inliers for a verified pair
     "ransac_px": 1.0,               # essential-matrix RANSAC threshold, px
     "mapper": "incremental",        # incremental | global
+    # incremental mapper: a frame registers on >= this many PnP inliers / this inlier share.
+    # COLMAP's 30 / 0.25 broke the model where the scope swings past the ridge between two
+    # infundibula (close, bright wall, short tracks); 15 / 0.1 keep it in one piece.
+    "abs_pose_min_inliers": 15,
+    "abs_pose_min_inlier_ratio": 0.1,
+    "ba_global_ratio": 1.1,         # global BA after the model grew by this factor (COLMAP: 1.1)
     "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model
     "seed": 0,
     "num_threads": -1,              # COLMAP threads (-1: all cores)
@@ -288,6 +294,10 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict) -> di
     opts.multiple_models = True
     opts.random_seed = int(conf["seed"])
     opts.min_model_size = 10
+    opts.mapper.abs_pose_min_num_inliers = int(conf["abs_pose_min_inliers"])
+    opts.mapper.abs_pose_min_inlier_ratio = float(conf["abs_pose_min_inlier_ratio"])
+    opts.ba_global_frames_ratio = float(conf["ba_global_ratio"])
+    opts.ba_global_points_ratio = float(conf["ba_global_ratio"])
     opts.num_threads = int(conf["num_threads"])
     return pycolmap.incremental_mapping(db_path, image_root, out, opts)
 

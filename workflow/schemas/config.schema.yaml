@@ -280,6 +280,27 @@ properties:
         type: string
         enum: [incremental, global]
         default: incremental
+      abs_pose_min_inliers:
+        description: >-
+          Incremental mapper -- a keyframe registers on at least this many PnP inliers
+          (COLMAP's 30 broke the model where the scope swings close past the ridge between two
+          infundibula).
+        type: integer
+        minimum: 6
+        default: 15
+      abs_pose_min_inlier_ratio:
+        description: Incremental mapper -- and on at least this share of PnP inliers.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.1
+      ba_global_ratio:
+        description: >-
+          Incremental mapper -- global bundle adjustment each time the model grew by this
+          factor (COLMAP's default 1.1; larger is faster, with more drift between adjustments).
+        type: number
+        exclusiveMinimum: 1
+        default: 1.1
       min_registered_fraction:
         description: The job fails when the largest model holds fewer keyframes than this share.
         type: number
@@ -361,5 +382,167 @@ properties:
                   type: array
                   minItems: 3
                   items: {type: array, minItems: 3, maxItems: 3, items: {type: number}}
+
+  localize:
+    description: >-
+      Stage 'localize' (paper's stage 2a) -- each query frame against the phantom's registered
+      reference: VLAD retrieval plus the reference frames near the last accepted pose, matching,
+      an essential-matrix filter per reference frame, PnP on the gathered 2D-3D matches, then
+      the inside-the-mesh and speed filters and gap bridging.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      features:
+        description: Extractor settings; null uses those the reference model was built with.
+        type: [object, "null"]
+        default: null
+      min_sharpness_rel:
+        description: Frames below this share of the video's median sharpness are `blurred`.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.35
+      min_features:
+        description: Fewer local features than this gives `too_few_features`.
+        type: integer
+        minimum: 1
+        default: 30
+      retrieval_k:
+        description: Reference frames retrieved by VLAD per query frame.
+        type: integer
+        minimum: 1
+        default: 10
+      prior_k:
+        description: Plus this many reference frames nearest the last accepted pose (0 = off).
+        type: integer
+        minimum: 0
+        default: 5
+      vocabulary_size:
+        description: VLAD words, trained on the reference descriptors.
+        type: integer
+        minimum: 8
+        default: 64
+      vocabulary_samples:
+        description: Reference descriptors sampled to train the vocabulary.
+        type: integer
+        minimum: 100
+        default: 10000
+      min_inliers:
+        description: Essential-matrix inliers a retrieved reference frame needs to be used.
+        type: integer
+        minimum: 5
+        default: 15
+      min_inlier_ratio:
+        description: And its share of inliers among the matches.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.25
+      ransac_px:
+        description: Essential-matrix RANSAC threshold (px).
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      pnp_max_error_px:
+        description: PnP RANSAC threshold in px at 256 px image width (scaled with the width).
+        type: number
+        exclusiveMinimum: 0
+        default: 4.0
+      min_pnp_inliers:
+        description: PnP inliers needed to accept a pose.
+        type: integer
+        minimum: 4
+        default: 20
+      max_speed_mm_s:
+        description: A pose farther from the last accepted one than this speed allows is rejected.
+        type: number
+        exclusiveMinimum: 0
+        default: 135.0
+      floor_mm:
+        description: Added to the speed limit whatever the time step (mm).
+        type: number
+        minimum: 0
+        default: 2.0
+      max_gap_s:
+        description: Bridge gaps shorter than this (s) by interpolation; 0 turns bridging off.
+        type: number
+        minimum: 0
+        default: 0.5
+      seed:
+        description: Seeds the vocabulary and the PnP RANSAC.
+        type: integer
+        default: 0
+
+  visibility:
+    description: Stage 'visibility' -- rays from each localized pose into the CT mesh (Embree).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      grid_step_px:
+        description: One ray every this many pixels inside the endoscope mask.
+        type: integer
+        minimum: 1
+        default: 4
+      max_view_depth_mm:
+        description: First hits farther than this along the ray are not seen (mm).
+        type: number
+        exclusiveMinimum: 0
+        default: 30.0
+      mark:
+        description: Which vertices a hit marks seen, the hit triangle's corners or its nearest corner.
+        type: string
+        enum: [triangle, nearest]
+        default: triangle
+
+  visitation:
+    description: Stage 'visitation' -- per video and calyx, score, dwell time and visited.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      vs_thd:
+        description: Visited when the score (seen share of the calyx's vertices) is above this.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.45
+      min_view_share:
+        description: A frame has the calyx in view when it sees this share of its vertices.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.05
+      min_dwell_s:
+        description: Mode `dwell` also needs the calyx in view this long (s).
+        type: number
+        minimum: 0
+        default: 0.5
+      mode:
+        description: "`paper`: score only; `dwell`: score and dwell time."
+        type: string
+        enum: [paper, dwell]
+        default: dwell
+      use_interpolated:
+        description: Count frames whose pose was interpolated by gap bridging.
+        type: boolean
+        default: true
+
+  qa:
+    description: Stage 'qa' -- side-by-side real frame and CT mesh rendered from its pose.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      n:
+        description: Localized frames sampled per video.
+        type: integer
+        minimum: 0
+        default: 8
+      seed:
+        description: Seeds the sampling.
+        type: integer
+        default: 0
 
 required: [samples, phantoms, results, calibration]
