@@ -22,10 +22,14 @@ def _synth(args: argparse.Namespace) -> int:
 
 
 def _frames(args: argparse.Namespace) -> int:
-    from .frames import extract_frames
+    import pyarrow.parquet as pq
 
-    table = extract_frames(args.video, args.out, stride=args.stride, image_format=args.format)
-    print(f"{table.num_rows} frames -> {args.out}")
+    from .frames import main
+
+    out = Path(args.out)
+    table = main(args.video, out / "images", out / "frames.parquet", out / "mask.png",
+                 {"stride": args.stride, "image_format": args.format})
+    print(f"{pq.read_metadata(table).num_rows} frames -> {out}/images, {out}/frames.parquet, {out}/mask.png")
     return 0
 
 
@@ -46,6 +50,26 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _mesh(args: argparse.Namespace) -> int:
     from .segmentation import run
+
+    return run(args)
+
+
+def _localize(args: argparse.Namespace) -> int:
+    from .localization import main
+
+    s = main(args.frames, args.reference, args.intrinsics, args.out, mesh=args.mesh, threads=args.threads)
+    print(f"localized {100 * s['localized_fraction']:.1f} % of {s['n_frames']} frames -> {args.out}")
+    return 0
+
+
+def _visibility(args: argparse.Namespace) -> int:
+    from .visibility import run
+
+    return run(args)
+
+
+def _visitation(args: argparse.Namespace) -> int:
+    from .visitation import run
 
     return run(args)
 
@@ -78,6 +102,25 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("mesh", help="CT label volume -> labelled triangle mesh (mm)")
     mesh_arguments(m)
     m.set_defaults(func=_mesh)
+
+    lo = sub.add_parser("localize", help="query video frames -> poses against a reference (stage 2a)")
+    lo.add_argument("frames", help="frames folder of the query video (frames.parquet, mask.png, images/)")
+    lo.add_argument("reference", help="reference/{phantom}/ folder (sfm_ct/, database.db, keyframes.parquet)")
+    lo.add_argument("intrinsics", help="intrinsics JSON of the scope")
+    lo.add_argument("--out", required=True, help="poses parquet to write")
+    lo.add_argument("--mesh", default=None, help="CT mesh PLY for the outside-the-lumen filter")
+    lo.add_argument("--threads", type=int, default=1)
+    lo.set_defaults(func=_localize)
+
+    from .visibility import add_arguments as visibility_arguments
+    from .visitation import add_arguments as visitation_arguments
+
+    vi = sub.add_parser("visibility", help="poses -> CT mesh vertices seen per frame (Embree)")
+    visibility_arguments(vi)
+    vi.set_defaults(func=_visibility)
+    vs = sub.add_parser("visitation", help="seen vertices -> score, dwell and visited per calyx")
+    visitation_arguments(vs)
+    vs.set_defaults(func=_visitation)
 
     c = sub.add_parser("calibrate", help="ChArUco images -> intrinsics.json")
     c.add_argument("images", help="folder of calibration images")
