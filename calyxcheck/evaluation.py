@@ -1,0 +1,149 @@
+"""Stage 'evaluate': one query video's poses and visitation against whatever truth exists.
+
+Three independent checks, each written only when its truth is available:
+
+``em``
+    The paper's protocol (section "Query Localization Accuracy"): 10 % of the localized frames,
+    spread over the video, are fiducials that fit the rigid tracker -> CT transform; the error
+    is the camera-centre distance on the other 90 % (:func:`calyxcheck.accuracy.em_pose_error`).
+    Interpolated (gap-bridged) frames are left out: they are not localizations.
+``ground_truth``
+    Synthetic cohorts: camera-centre error of every localized frame against the generator's
+    pose in the CT frame (no fitting at all), the localized fraction among frames above the
+    blur cut, and how many accepted poses are more than ``gross_mm`` from the truth.
+``classification``
+    Expert annotations (``annotations.tsv``: video_id, calyx_label, visited): per calyx, whether
+    the visitation stage's ``visited`` agrees.
+
+Output ``evaluation/{video}.json``::
+
+    {"video_id": ..., "n_frames": ..., "localized_fraction": ...,
+     "em": {"mean_mm", "std_mm", "median_mm", "n_fiducials", "n_targets", ...} | null,
+     "ground_truth": {"mean_mm", "median_mm", "p90_mm", "max_mm", "n_frames", "n_gross",
+                      "localized_fraction_sharp", "interpolated": {...}} | null,
+     "classification": {"n_calyces", "n_correct", "accuracy", "calyces": [...]} | null}
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from .accuracy import em_pose_error, pose_error
+from .camera import camera_center, qt_to_pose
+from .io import atomic_write_json, read_sheet
+from .reference import read_em_track, read_pose_table
+
+log = logging.getLogger(__name__)
+
+GROSS_MM = 10.0
+
+
+def _centres(poses) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """poses table -> frame (n,), localized (n,), interpolated (n,), centres (n, 3) mm (NaN when
+    not localized)."""
+    frame = poses["frame"].to_numpy()
+    loc = poses["localized"].to_numpy(zero_copy_only=False).astype(bool)
+    interp = poses["interpolated"].to_numpy(zero_copy_only=False).astype(bool)
+    qt = np.stack([poses[c].to_numpy(zero_copy_only=False).astype(float)
+                   for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")], axis=1)
+    centres = np.full((len(frame), 3), np.nan)
+    if loc.any():
+        R, t = qt_to_pose(qt[loc])
+        centres[loc] = camera_center(R, t)
+    return frame, loc, interp, centres
+
+
+def evaluate_ground_truth(poses, gt_path: str | os.PathLike, gross_mm: float = GROSS_MM) -> dict:
+    """Camera-centre error of the localized frames against synthetic ground truth (CT, mm)."""
+    frame, loc, interp, est = _centres(poses)
+    gt_frame, gt_c = read_pose_table(gt_path)
+    lookup = dict(zip(gt_frame.tolist(), range(len(gt_frame))))
+    have = np.array([f in lookup for f in frame.tolist()])
+    if not have.all():
+        raise ValueError(f"{gt_path}: no ground-truth pose for {int((~have).sum())} frames of the "
+                         f"poses table (e.g. frame {int(frame[~have][0])})")
+    gt = gt_c[[lookup[f] for f in frame.tolist()]]
+    reasons = poses["reason"].to_pylist()
+    sharp = np.array([r != "blurred" for r in reasons]) | loc
+    out: dict = {"n_frames": len(frame),
+                 "localized_fraction_sharp": float((loc & ~interp & sharp).sum() / max(1, sharp.sum()))}
+    real = loc & ~interp
+    if real.any():
+        err = np.linalg.norm(est[real] - gt[real], axis=1)
+        out.update(pose_error(est[real], gt[real]), n_frames=int(real.sum()),
+                   n_gross=int((err > gross_mm).sum()), gross_mm=gross_mm)
+    if (loc & interp).any():
+        err = np.linalg.norm(est[loc & interp] - gt[loc & interp], axis=1)
+        out["interpolated"] = {"n_frames": len(err), "mean_mm": float(err.mean()),
+                               "median_mm": float(np.median(err)), "max_mm": float(err.max())}
+    return out
+
+
+def evaluate_em(poses, em_path: str | os.PathLike, seed: int = 0) -> dict | None:
+    """The paper's EM pose error of the localized (not interpolated) frames, or None with fewer
+    than 10 of them."""
+    frame, loc, interp, est = _centres(poses)
+    em_frame, em_pos = read_em_track(em_path)
+    lookup = dict(zip(em_frame.tolist(), range(len(em_frame))))
+    use = [i for i in np.flatnonzero(loc & ~interp) if int(frame[i]) in lookup]
+    if len(use) < 10:
+        log.warning("%s: only %d localized frames with EM; no EM pose error", em_path, len(use))
+        return None
+    return em_pose_error(est[use], em_pos[[lookup[int(frame[i])] for i in use]], seed=seed)
+
+
+def evaluate_classification(visitation, annotations_tsv: str | os.PathLike, video_id: str) -> dict | None:
+    """Per-calyx agreement of ``visited`` with the expert annotation; None when the sheet has no
+    rows for this video."""
+    rows = [r for r in read_sheet(annotations_tsv) if r.get("video_id") == video_id]
+    if not rows:
+        return None
+    for r in rows:
+        if not {"calyx_label", "visited"} <= set(r):
+            raise ValueError(f"{annotations_tsv}: the annotations need the columns video_id, "
+                             f"calyx_label, visited")
+    ours = {int(c): bool(v) for c, v in zip(visitation["calyx_id"].to_pylist(),
+                                            visitation["visited"].to_pylist())}
+    scores = dict(zip(visitation["calyx_id"].to_pylist(), visitation["score"].to_pylist()))
+    out = []
+    for r in rows:
+        c = int(r["calyx_label"])
+        if c not in ours:
+            raise ValueError(f"{annotations_tsv}: {video_id} calyx {c} is not a calyx of the "
+                             f"phantom's CT mesh")
+        truth = str(r["visited"]).strip().lower() in ("1", "true", "yes")
+        out.append({"calyx_id": c, "annotated_visited": truth, "visited": ours[c],
+                    "score": float(scores[c]), "correct": ours[c] == truth,
+                    "intent": r.get("intent") or None})
+    n_ok = sum(o["correct"] for o in out)
+    return {"n_calyces": len(out), "n_correct": n_ok, "accuracy": n_ok / len(out), "calyces": out}
+
+
+def main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike, video_id: str,
+         out_json: str | os.PathLike, gt_poses: str | None = None, em_track: str | None = None,
+         annotations: str | None = None, seed: int = 0) -> dict:
+    """Workflow entry: write ``evaluation/{video}.json`` (see the module docstring)."""
+    poses = pq.read_table(poses_parquet)
+    visitation = pq.read_table(visitation_parquet)
+    loc = poses["localized"].to_numpy(zero_copy_only=False).astype(bool)
+    out = {"video_id": video_id, "n_frames": int(poses.num_rows),
+           "localized_fraction": float(loc.mean()) if len(loc) else 0.0,
+           "em": evaluate_em(poses, em_track, seed) if em_track else None,
+           "ground_truth": evaluate_ground_truth(poses, gt_poses) if gt_poses else None,
+           "classification": (evaluate_classification(visitation, annotations, video_id)
+                              if annotations else None)}
+    atomic_write_json(out_json, out)
+    summary = {"localized": round(out["localized_fraction"], 3)}
+    if out["ground_truth"] and "mean_mm" in out["ground_truth"]:
+        summary["gt_mean_mm"] = round(out["ground_truth"]["mean_mm"], 3)
+    if out["em"]:
+        summary["em_mean_mm"] = round(out["em"]["mean_mm"], 3)
+    if out["classification"]:
+        summary["correct"] = f"{out['classification']['n_correct']}/{out['classification']['n_calyces']}"
+    log.info("%s: %s -> %s", video_id, summary, Path(out_json))
+    return out

@@ -1,0 +1,889 @@
+"""Stage 'localize' (the paper's stage 2a): every frame of a query video -> a camera pose in CT mm.
+
+The reference model of the phantom (stage 'reference': ``sfm_ct/``, the COLMAP model registered
+into the CT frame, with its ``database.db`` and ``keyframes.parquet``) is loaded once into a
+:class:`ReferenceIndex`. Each query frame then goes through, in order:
+
+1. local features (:mod:`calyxcheck.features`, with the same settings as the reference) inside
+   the field stop;
+2. candidate reference images: the top ``retrieval_k`` by global VLAD retrieval
+   (:mod:`calyxcheck.retrieval`; the paper uses NetVLAD), plus a temporal prior -- the
+   ``prior_k`` reference images whose camera centres are nearest the last accepted pose;
+3. local matching to each candidate and a RANSAC essential-matrix filter
+   (:func:`calyxcheck.features.verify_pair`) that drops a candidate with fewer than
+   ``min_inliers`` inliers or an inlier ratio below ``min_inlier_ratio``;
+4. the 2D--3D correspondences of the surviving candidates' inlier matches (one 3D point per
+   query keypoint, by vote), and PnP with LO-RANSAC and refinement, the calibrated camera held
+   fixed (``pycolmap.estimate_and_refine_absolute_pose``); accepted with at least
+   ``min_pnp_inliers`` inliers;
+5. spatio-temporal filters (pure functions, :func:`outside_mesh` and :func:`too_fast`): a camera
+   centre outside the CT lumen is rejected, and so is a pose farther from the last accepted one
+   than ``max_speed_mm_s * dt + floor_mm`` (the paper's 135 mm/s).
+
+Every frame keeps a row: when a frame is not localized its pose is NaN and ``reason`` says at
+which step it failed. A failed frame never inherits a pose from a retrieved image (hloc's
+fallback): a wrong pose would mark calyces as seen that were not. Short gaps between two accepted
+poses can afterwards be bridged by interpolation (:func:`bridge_gaps`), marked
+``interpolated``.
+
+Output schema (:data:`POSES_SCHEMA`), one row per query frame:
+``frame`` int64, ``t_s`` float64, ``localized`` bool, ``reason`` string (null when localized;
+else one of :data:`REASONS`), ``qw, qx, qy, qz, tx, ty, tz`` float64 (camera-from-CT,
+``x_cam = R x_ct + t``, mm, scalar-first unit quaternion with ``qw >= 0``; NaN when not
+localized), ``n_inliers`` int32 (PnP inliers; 0 when PnP did not run), ``interpolated`` bool.
+The schema metadata key ``localization`` holds a JSON summary (localized fraction, per-reason
+counts, timings, configuration).
+
+Units: millimetres and seconds. Pixels follow OpenCV (pixel centre (0, 0) at (0.0, 0.0));
+COLMAP's +0.5 offset is added only where pycolmap is called.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2  # before pycolmap (see DESIGN.md)
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from scipy.spatial.transform import Rotation, Slerp
+
+from .camera import Camera, camera_center, pose_to_qt, qt_to_pose
+from .features import (
+    Features,
+    descriptors_from_uint8,
+    descriptors_to_uint8,
+    make_extractor,
+    match,
+    verify_pair,
+)
+from .features import make_conf as feature_conf
+from .io import atomic_write_parquet, merge_conf
+from .retrieval import Vocabulary, top_k
+
+__all__ = [
+    "DEFAULT_CONF",
+    "POSES_SCHEMA",
+    "REASONS",
+    "LocalizationError",
+    "ReferenceIndex",
+    "bridge_gaps",
+    "cli",
+    "filter_poses",
+    "localize_video",
+    "main",
+    "mesh_inside",
+    "outside_mesh",
+    "speed_limit_mm",
+    "summarize",
+    "too_fast",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CONF = {
+    "features": None,            # extractor settings; None: those the reference was built with
+    "min_sharpness_rel": 0.35,   # main(): frames below this share of the median sharpness: blurred
+    "min_features": 30,          # fewer query features: too_few_features
+    "retrieval_k": 10,           # candidates by VLAD retrieval
+    "prior_k": 5,                # plus the reference images nearest the last accepted pose
+    "vocabulary_size": 64,       # VLAD words (trained on the reference descriptors)
+    "vocabulary_samples": 10000,  # descriptors sampled to train it (k-means++ cost grows with it)
+    "min_inliers": 15,           # essential-matrix inliers for a candidate to survive
+    "min_inlier_ratio": 0.25,    # ... and inliers / matches
+    "ransac_px": 1.0,            # essential-matrix RANSAC threshold, px (undistorted)
+    "pnp_max_error_px": 4.0,     # PnP RANSAC reprojection threshold, px at 256 px image width
+    "min_pnp_inliers": 20,       # PnP inliers to accept a pose
+    "max_speed_mm_s": 135.0,     # speed filter: the paper's maximum scope-tip speed
+    "floor_mm": 2.0,             # ... plus this distance, whatever the time step
+    "max_gap_s": 0.5,            # main(): bridge gaps shorter than this (0: no bridging)
+    "seed": 0,                   # vocabulary sampling, k-means and PnP RANSAC
+}
+
+REASONS = ("blurred", "too_few_features", "no_retrieval_match", "pnp_failed", "too_few_inliers",
+           "outside_mesh", "too_fast")
+
+POSES_SCHEMA = pa.schema([
+    ("frame", pa.int64()), ("t_s", pa.float64()), ("localized", pa.bool_()),
+    ("reason", pa.string()),
+    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
+    ("tx", pa.float64()), ("ty", pa.float64()), ("tz", pa.float64()),
+    ("n_inliers", pa.int32()), ("interpolated", pa.bool_()),
+])
+
+_QT = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+_META_KEY = b"localization"
+
+InsideFn = Callable[[np.ndarray], np.ndarray]
+
+
+class LocalizationError(ValueError):
+    """An input of the localization stage is missing or unusable; the message names the file."""
+
+
+def make_conf(conf: dict | None) -> dict:
+    """DEFAULT_CONF updated with ``conf``; unknown keys are an error."""
+    return merge_conf(DEFAULT_CONF, conf, "localize")
+
+
+# ---------------------------------------------------------------------- the reference
+@dataclass(eq=False)
+class ReferenceIndex:
+    """What localization needs of a registered reference model, loaded once per phantom.
+
+    Built by :meth:`from_files` (or :meth:`from_dir`) from the registered COLMAP model
+    (``sfm_ct/``, CT mm), its ``database.db`` (keypoints and descriptors of every keyframe) and
+    ``keyframes.parquet``. Only registered images are kept. Descriptors stay in COLMAP's uint8
+    form (128 B per feature instead of 512) and are converted per match.
+
+    The VLAD vocabulary is trained here on a sample of the reference descriptors. It is
+    deterministic: the sample is drawn and k-means is seeded from ``seed`` alone, so the same
+    reference and settings always give the same vocabulary and hence the same retrieval.
+
+    Attributes
+    ----------
+    names : list of str, (n,)
+        COLMAP image names of the registered reference images.
+    image_ids : (n,) int64
+        Their COLMAP image ids.
+    video_ids : list of str, (n,)
+        Reference video of each image (``keyframes.parquet``).
+    frames : (n,) int64
+        Source-frame index of each image in its video.
+    keypoints : list of (m_i, 2) float32
+        Keypoints, OpenCV pixel convention.
+    descriptors : list of (m_i, d) uint8
+        Descriptors as the database stores them (see :func:`~calyxcheck.features.descriptors_to_uint8`).
+    point3D_ids : list of (m_i,) int64
+        The model's 3D point observed by each keypoint, -1 when none.
+    point_ids : (p,) int64, sorted
+        Ids of the model's 3D points; ``point_xyz[k]`` is the position of ``point_ids[k]``.
+    point_xyz : (p, 3) float64
+        3D point positions, CT mm.
+    R : (n, 3, 3) float64, t : (n, 3) float64
+        Camera-from-CT poses of the reference images (mm).
+    centres : (n, 3) float64
+        Camera centres, CT mm.
+    camera : Camera
+        The model's (first) camera, for a consistency check against the query intrinsics.
+    features_conf : dict
+        The feature-extractor settings queries must use.
+    vocabulary : Vocabulary
+    vlad : (n, k * d) float32
+        Global descriptors of the reference images, L2-normalised.
+    source : str
+        The model folder it was built from.
+    """
+
+    names: list[str]
+    image_ids: np.ndarray
+    video_ids: list[str]
+    frames: np.ndarray
+    keypoints: list[np.ndarray]
+    descriptors: list[np.ndarray]
+    point3D_ids: list[np.ndarray]
+    point_ids: np.ndarray
+    point_xyz: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    centres: np.ndarray
+    camera: Camera
+    features_conf: dict
+    vocabulary: Vocabulary
+    vlad: np.ndarray
+    source: str = ""
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_dir(cls, reference_dir: str | Path, conf: dict | None = None) -> ReferenceIndex:
+        """The index of a stage-1 output folder ``reference/{phantom}/``.
+
+        Reads ``sfm_ct/``, ``database.db``, ``keyframes.parquet`` and, when present,
+        ``reconstruction.json`` (for the feature settings the reference was built with).
+        """
+        d = Path(reference_dir)
+        features_conf = None
+        rj = d / "reconstruction.json"
+        if rj.is_file():
+            try:
+                features_conf = json.loads(rj.read_text()).get("conf", {}).get("features")
+            except (json.JSONDecodeError, AttributeError) as e:
+                raise LocalizationError(f"{rj}: not a reconstruction summary ({e})") from e
+        return cls.from_files(d / "sfm_ct", d / "database.db", d / "keyframes.parquet", conf,
+                              reference_features=features_conf)
+
+    @classmethod
+    def from_files(cls, model_dir: str | Path, database: str | Path, keyframes: str | Path,
+                   conf: dict | None = None, reference_features: dict | None = None) -> ReferenceIndex:
+        """Build the index from explicit paths.
+
+        Parameters
+        ----------
+        model_dir : the registered COLMAP model (``sfm_ct/``), CT mm.
+        database : its COLMAP ``database.db`` (keypoints +0.5 px, uint8 descriptors).
+        keyframes : ``keyframes.parquet`` of the reconstruction (``video_id, frame, name``).
+        conf : localization settings (:data:`DEFAULT_CONF`; ``features``, ``vocabulary_size``,
+            ``vocabulary_samples`` and ``seed`` are used here).
+        reference_features : the extractor settings the reference was built with; used when
+            ``conf['features']`` is None.
+
+        Raises
+        ------
+        LocalizationError
+            A file is missing or unreadable, the model has no registered image or 3D point, or
+            the database or keyframe table does not belong to the model.
+        """
+        import pycolmap
+
+        conf = make_conf(conf)
+        model_dir, database, keyframes = Path(model_dir), Path(database), Path(keyframes)
+        if not model_dir.is_dir():
+            raise LocalizationError(f"{model_dir}: registered reference model (sfm_ct/) not found")
+        if not database.is_file():
+            raise LocalizationError(f"{database}: COLMAP database of the reference not found")
+        if not keyframes.is_file():
+            raise LocalizationError(f"{keyframes}: keyframe table of the reference not found")
+        try:
+            rec = pycolmap.Reconstruction(model_dir)
+        except Exception as e:  # pycolmap raises plain RuntimeErrors / ValueErrors
+            raise LocalizationError(f"{model_dir}: cannot read the COLMAP model ({e})") from e
+        images = sorted((img for img in rec.images.values() if img.has_pose), key=lambda i: i.name)
+        if not images:
+            raise LocalizationError(f"{model_dir}: the model has no registered image")
+        if rec.num_points3D() == 0:
+            raise LocalizationError(f"{model_dir}: the model has no 3D points")
+
+        kf = pq.read_table(keyframes)
+        missing_cols = {"video_id", "frame", "name"} - set(kf.column_names)
+        if missing_cols:
+            raise LocalizationError(f"{keyframes}: missing column(s) {', '.join(sorted(missing_cols))}")
+        kf_rows = {r["name"]: r for r in kf.select(["video_id", "frame", "name"]).to_pylist()}
+        unknown = [img.name for img in images if img.name not in kf_rows]
+        if unknown:
+            raise LocalizationError(f"{keyframes}: {len(unknown)} registered images of {model_dir} "
+                                    f"are not listed, e.g. {unknown[0]!r}; the files come from "
+                                    "different reconstructions")
+
+        # 3D points: sorted ids for a searchsorted lookup instead of a dict of objects
+        pids = np.array(sorted(rec.point3D_ids()), np.int64)
+        xyz = np.array([rec.points3D[int(p)].xyz for p in pids], np.float64).reshape(-1, 3)
+
+        db = pycolmap.Database.open(database)
+        try:
+            db_ids = {img.name: img.image_id for img in db.read_all_images()}
+            keypoints, descriptors, point3D_ids = [], [], []
+            for img in images:
+                if img.name not in db_ids:
+                    raise LocalizationError(f"{database}: image {img.name!r} of {model_dir} is not in "
+                                            "the database")
+                iid = db_ids[img.name]
+                kp = np.asarray(db.read_keypoints(iid), np.float32)
+                desc = np.asarray(db.read_descriptors(iid).data, np.uint8)
+                n2d = img.num_points2D()
+                if len(kp) != n2d or len(desc) != n2d:
+                    raise LocalizationError(
+                        f"{database}: image {img.name!r} has {len(kp)} keypoints and {len(desc)} "
+                        f"descriptors but {n2d} points in {model_dir}; the database does not "
+                        "belong to the model")
+                ids = np.full(n2d, -1, np.int64)
+                obs = img.get_observation_point2D_idxs()
+                if obs:
+                    pts = img.points2D
+                    ids[obs] = [pts[i].point3D_id for i in obs]
+                keypoints.append(np.ascontiguousarray(kp[:, :2] - 0.5))  # COLMAP -> OpenCV pixels
+                descriptors.append(desc)
+                point3D_ids.append(ids)
+        finally:
+            db.close()
+
+        R = np.stack([img.cam_from_world().rotation.matrix() for img in images])
+        t = np.stack([np.asarray(img.cam_from_world().translation, np.float64) for img in images])
+        cam = rec.cameras[images[0].camera_id]
+        p = list(cam.params)
+        dist = (p[4], p[5], p[6], p[7], 0.0) if cam.model.name == "OPENCV" else (0.0,) * 5
+        model_camera = Camera(int(cam.width), int(cam.height), cam.focal_length_x, cam.focal_length_y,
+                              cam.principal_point_x - 0.5, cam.principal_point_y - 0.5, dist)
+
+        fconf = conf["features"] if conf["features"] is not None else (reference_features or {})
+        if conf["features"] is not None and reference_features is not None \
+                and feature_conf(conf["features"]) != feature_conf(reference_features):
+            log.warning("localize.features %s differ from the reference's %s; matching suffers",
+                        conf["features"], reference_features)
+
+        # vocabulary: a fixed-seed sample (memory stays bounded whatever the model's size)
+        rng = np.random.default_rng(int(conf["seed"]))
+        per_image = max(1, math.ceil(conf["vocabulary_samples"] / len(images)))
+        sample = [descriptors_from_uint8(d[rng.choice(len(d), min(per_image, len(d)), replace=False)])
+                  for d in descriptors if len(d)]
+        try:
+            vocab = Vocabulary.train(sample, k=int(conf["vocabulary_size"]),
+                                     max_samples=int(conf["vocabulary_samples"]), seed=int(conf["seed"]))
+        except ValueError as e:
+            raise LocalizationError(f"{database}: {e}") from e
+        vlad = np.stack([vocab.vlad(descriptors_from_uint8(d)) for d in descriptors]).astype(np.float32)
+        index = cls(
+            names=[img.name for img in images],
+            image_ids=np.array([db_ids[img.name] for img in images], np.int64),
+            video_ids=[str(kf_rows[img.name]["video_id"]) for img in images],
+            frames=np.array([int(kf_rows[img.name]["frame"]) for img in images], np.int64),
+            keypoints=keypoints, descriptors=descriptors, point3D_ids=point3D_ids,
+            point_ids=pids, point_xyz=xyz, R=R, t=t, centres=camera_center(R, t),
+            camera=model_camera, features_conf=dict(fconf), vocabulary=vocab, vlad=vlad,
+            source=str(model_dir),
+        )
+        log.info("reference %s: %d registered images, %d 3D points, %d features (median %d / image)",
+                 model_dir, len(images), len(pids), sum(len(k) for k in keypoints),
+                 int(np.median([len(k) for k in keypoints])))
+        return index
+
+    # ------------------------------------------------------------------ queries
+    def features(self, i: int) -> Features:
+        """Features of reference image ``i`` (float descriptors, L2-normalised)."""
+        return Features(self.keypoints[i], np.zeros(len(self.keypoints[i]), np.float32),
+                        descriptors_from_uint8(self.descriptors[i]))
+
+    def points(self, ids: np.ndarray) -> np.ndarray:
+        """(k,) 3D point ids (all present in the model) -> (k, 3) positions, CT mm."""
+        return self.point_xyz[np.searchsorted(self.point_ids, ids)]
+
+    def nearest(self, centre_mm: np.ndarray, k: int) -> np.ndarray:
+        """Indices (<= k,) of the reference images whose camera centres are nearest ``centre_mm``."""
+        if k <= 0:
+            return np.zeros(0, np.int64)
+        d = np.linalg.norm(self.centres - np.asarray(centre_mm, float), axis=1)
+        k = min(k, len(d))
+        idx = np.argpartition(d, k - 1)[:k]
+        return idx[np.argsort(d[idx])]
+
+
+# ---------------------------------------------------------------------- spatio-temporal filters
+def speed_limit_mm(dt_s: float | np.ndarray, max_speed_mm_s: float = 135.0,
+                   floor_mm: float = 2.0) -> float | np.ndarray:
+    """Largest plausible camera displacement (mm) over ``dt_s`` seconds: ``v_max |dt| + floor``."""
+    return max_speed_mm_s * np.abs(dt_s) + floor_mm
+
+
+def too_fast(centre_mm: np.ndarray, t_s: float, last_centre_mm: np.ndarray | None,
+             last_t_s: float | None, max_speed_mm_s: float = 135.0, floor_mm: float = 2.0) -> bool:
+    """Whether a camera centre (3,) mm at ``t_s`` is farther from the last accepted one than the
+    speed limit allows (:func:`speed_limit_mm`). False when there is no last accepted pose."""
+    if last_centre_mm is None or last_t_s is None:
+        return False
+    dist = float(np.linalg.norm(np.asarray(centre_mm, float) - np.asarray(last_centre_mm, float)))
+    return dist > speed_limit_mm(t_s - last_t_s, max_speed_mm_s, floor_mm)
+
+
+def outside_mesh(centres_mm: np.ndarray, inside: InsideFn | None) -> np.ndarray:
+    """(n, 3) or (3,) camera centres, mm -> (n,) bool, True where ``inside`` says outside.
+
+    ``inside`` maps (n, 3) points to (n,) bool (e.g.
+    :meth:`calyxcheck.visibility.MeshIndex.inside`); None accepts everything.
+    """
+    c = np.atleast_2d(np.asarray(centres_mm, np.float64))
+    if inside is None:
+        return np.zeros(len(c), bool)
+    ok = np.asarray(inside(c), bool).reshape(-1)
+    if ok.shape != (len(c),):
+        raise ValueError(f"inside() returned shape {ok.shape} for {len(c)} points")
+    return ~ok
+
+
+def filter_poses(table: pa.Table, inside: InsideFn | None = None, max_speed_mm_s: float = 135.0,
+                 floor_mm: float = 2.0) -> pa.Table:
+    """Apply the two spatio-temporal filters to a poses table, in time order.
+
+    A localized row whose camera centre is outside the mesh becomes ``outside_mesh``; one farther
+    from the last *accepted* row than the speed limit becomes ``too_fast``. Rejected rows get
+    NaN poses (their ``n_inliers`` is kept). This is what :func:`localize_video` does online; it
+    is here for tables from elsewhere and for tests. Interpolated rows are left as they are.
+    """
+    order = np.argsort(table["t_s"].to_numpy(), kind="stable")
+    cols = _columns(table)
+    last_c = last_t = None
+    for i in order:
+        if not cols["localized"][i] or cols["interpolated"][i]:
+            continue
+        R, t = qt_to_pose(np.array([cols[k][i] for k in _QT]))
+        c = camera_center(R[0], t[0])
+        reason = None
+        if outside_mesh(c, inside)[0]:
+            reason = "outside_mesh"
+        elif too_fast(c, cols["t_s"][i], last_c, last_t, max_speed_mm_s, floor_mm):
+            reason = "too_fast"
+        if reason is None:
+            last_c, last_t = c, cols["t_s"][i]
+        else:
+            _reject(cols, i, reason)
+    return _table(cols, table.schema.metadata)
+
+
+# ---------------------------------------------------------------------- per frame
+@dataclass
+class _FrameResult:
+    reason: str | None
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    n_inliers: int = 0
+
+
+class _Localizer:
+    """Per-frame steps 1-4 against one index (stateless between frames except the timers)."""
+
+    def __init__(self, index: ReferenceIndex, camera: Camera, mask: np.ndarray | None, conf: dict):
+        import pycolmap
+
+        self.index, self.camera, self.conf = index, camera, conf
+        self.mask = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
+        self.extractor = make_extractor(index.features_conf)
+        self.fconf = self.extractor.conf
+        self.pycolmap = pycolmap
+        self.pnp_camera = pycolmap.Camera(model="OPENCV", width=camera.width, height=camera.height,
+                                          params=camera.to_colmap_params())
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = float(conf["pnp_max_error_px"]) * camera.width / 256.0
+        est.ransac.random_seed = int(conf["seed"])
+        self.est_options = est
+        self.ref_options = pycolmap.AbsolutePoseRefinementOptions()
+        self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s"), 0.0)
+        self.n_candidates = self.n_survivors = 0
+
+    def __call__(self, grey: np.ndarray, prior_centre: np.ndarray | None) -> _FrameResult:
+        conf, index = self.conf, self.index
+        t0 = time.perf_counter()
+        if grey.ndim == 3:
+            grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
+        q = self.extractor(grey, self.mask)
+        # the same uint8 round trip as the reference's descriptors, so both sides match alike
+        qdesc = descriptors_from_uint8(descriptors_to_uint8(q.descriptors))
+        t1 = time.perf_counter()
+        self.timings["features_s"] += t1 - t0
+        if len(q) < conf["min_features"]:
+            return _FrameResult("too_few_features")
+
+        cand = list(top_k(index.vocabulary.vlad(qdesc)[None], index.vlad, int(conf["retrieval_k"]))[0]) \
+            if conf["retrieval_k"] > 0 else []
+        if prior_centre is not None:
+            cand += [i for i in index.nearest(prior_centre, int(conf["prior_k"])) if i not in cand]
+        t2 = time.perf_counter()
+        self.timings["retrieval_s"] += t2 - t1
+
+        # steps 3-4: matching, the essential-matrix filter, and 2D-3D correspondences
+        corr_q, corr_p, weight = [], [], []
+        for i in cand:
+            i = int(i)
+            m = match(qdesc, descriptors_from_uint8(index.descriptors[i]),
+                      self.fconf["ratio"], self.fconf["mutual"])
+            if len(m) < conf["min_inliers"]:
+                continue
+            inl, _, _, _ = verify_pair(q.keypoints, index.keypoints[i], m, self.camera,
+                                       float(conf["ransac_px"]))
+            n_inl = int(inl.sum())
+            if n_inl < conf["min_inliers"] or n_inl < conf["min_inlier_ratio"] * len(m):
+                continue
+            self.n_survivors += 1
+            m = m[inl]
+            pid = index.point3D_ids[i][m[:, 1]]
+            has = pid >= 0
+            corr_q.append(m[has, 0])
+            corr_p.append(pid[has])
+            weight.append(np.full(int(has.sum()), n_inl))
+        self.n_candidates += len(cand)
+        t3 = time.perf_counter()
+        self.timings["matching_s"] += t3 - t2
+        if not corr_q:
+            return _FrameResult("no_retrieval_match")
+        qi, pid = _dedupe(np.concatenate(corr_q), np.concatenate(corr_p), np.concatenate(weight))
+        if len(qi) < max(conf["min_pnp_inliers"], 4):
+            return _FrameResult("too_few_inliers", n_inliers=0)
+
+        pts2d = q.keypoints[qi].astype(np.float64) + 0.5  # OpenCV -> COLMAP pixel convention
+        pts3d = index.points(pid)
+        try:
+            res = self.pycolmap.estimate_and_refine_absolute_pose(
+                pts2d, pts3d, self.pnp_camera, self.est_options, self.ref_options)
+        except (RuntimeError, ValueError) as e:  # a degenerate configuration
+            log.debug("PnP raised %s", e)
+            res = None
+        self.timings["pnp_s"] += time.perf_counter() - t3
+        if res is None:
+            return _FrameResult("pnp_failed")
+        n = int(res["num_inliers"])
+        if n < conf["min_pnp_inliers"]:
+            return _FrameResult("too_few_inliers", n_inliers=n)
+        pose = res["cam_from_world"]
+        R = np.asarray(pose.rotation.matrix(), np.float64)
+        t = np.asarray(pose.translation, np.float64).reshape(3)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+            return _FrameResult("pnp_failed")
+        return _FrameResult(None, R, t, n)
+
+
+def _dedupe(q_idx: np.ndarray, p_ids: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One 3D point per query keypoint: the one most reference images agree on (ties: the
+    candidate with more essential-matrix inliers, then the lower id).
+
+    q_idx, p_ids, weight : (k,) query keypoint index, 3D point id, the candidate's inlier count.
+    Returns the unique query indices and their chosen point ids.
+    """
+    key = np.stack([q_idx.astype(np.int64), p_ids.astype(np.int64)])
+    pairs, inv, counts = np.unique(key, axis=1, return_inverse=True, return_counts=True)
+    # best weight of each (q, p) pair: the strongest candidate that proposed it
+    w = np.zeros(pairs.shape[1])
+    np.maximum.at(w, inv.ravel(), weight.astype(float))
+    order = np.lexsort((pairs[1], -w, -counts, pairs[0]))
+    q_sorted = pairs[0][order]
+    keep = np.ones(len(order), bool)
+    keep[1:] = q_sorted[1:] != q_sorted[:-1]
+    sel = order[keep]
+    return pairs[0][sel], pairs[1][sel]
+
+
+# ---------------------------------------------------------------------- the video
+def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.ndarray | None]],
+                   camera: Camera, mask: np.ndarray | None, conf: dict | None = None,
+                   inside: InsideFn | None = None, n_frames: int | None = None) -> pa.Table:
+    """Localize every frame of one query video against a reference.
+
+    Parameters
+    ----------
+    index : ReferenceIndex
+        The phantom's reference.
+    frames : iterable of (frame, t_s, grey)
+        In time order: source-frame index, time in seconds, and the (h, w) uint8 grey image
+        (BGR is converted). ``grey = None`` marks a frame the caller rejected as blurred: it gets
+        the row ``reason = 'blurred'`` without being processed.
+    camera : Camera
+        Calibrated intrinsics of the query video (held fixed in PnP).
+    mask : (h, w) uint8 or bool, optional
+        Where features may be detected (the field stop, eroded as for the reference; see
+        :func:`calyxcheck.reconstruction.feature_mask`).
+    conf : dict, optional
+        Overrides of :data:`DEFAULT_CONF`.
+    inside : callable, optional
+        (n, 3) CT-mm points -> (n,) bool, True inside the lumen (e.g.
+        :meth:`calyxcheck.visibility.MeshIndex.inside`); None: no outside-mesh filter.
+    n_frames : int, optional
+        Number of frames, for progress logging (taken from ``len(frames)`` when it has one).
+
+    Returns
+    -------
+    pyarrow.Table
+        :data:`POSES_SCHEMA`, one row per frame, ``interpolated`` all False; the summary JSON
+        under the schema metadata key ``localization``.
+    """
+    conf = make_conf(conf)
+    if (camera.width, camera.height) != (index.camera.width, index.camera.height) or \
+            abs(camera.fx / index.camera.fx - 1) > 0.01:
+        log.warning("query camera %dx%d f=%.1f differs from the reference's %dx%d f=%.1f; the "
+                    "essential-matrix filter assumes one camera", camera.width, camera.height,
+                    camera.fx, index.camera.width, index.camera.height, index.camera.fx)
+    if n_frames is None and hasattr(frames, "__len__"):
+        n_frames = len(frames)
+    loc = _Localizer(index, camera, mask, conf)
+    rows: dict[str, list] = {name: [] for name in POSES_SCHEMA.names}
+    last_c = last_t = None
+    t_start = time.perf_counter()
+    every = max(1, (n_frames or 1000) // 10)
+    k = 0
+    for k, (frame, t_s, grey) in enumerate(frames, start=1):
+        if grey is None:
+            res = _FrameResult("blurred")
+        else:
+            res = loc(np.asarray(grey), last_c)
+        if res.reason is None:
+            c = camera_center(res.R, res.t)
+            if outside_mesh(c, inside)[0]:
+                res.reason = "outside_mesh"
+            elif too_fast(c, float(t_s), last_c, last_t, conf["max_speed_mm_s"], conf["floor_mm"]):
+                res.reason = "too_fast"
+            else:
+                last_c, last_t = c, float(t_s)
+        rows["frame"].append(int(frame))
+        rows["t_s"].append(float(t_s))
+        rows["localized"].append(res.reason is None)
+        rows["reason"].append(res.reason)
+        qt = pose_to_qt(res.R, res.t)[0] if res.reason is None else np.full(7, np.nan)
+        for name, v in zip(_QT, qt):
+            rows[name].append(float(v))
+        rows["n_inliers"].append(int(res.n_inliers))
+        rows["interpolated"].append(False)
+        if k % every == 0:
+            done = np.mean(rows["localized"])
+            log.info("localized %d/%s frames (%.0f %% so far)", k, n_frames if n_frames else "?",
+                     100 * done)
+    elapsed = time.perf_counter() - t_start
+    cols = {f.name: np.array(rows[f.name], dtype=object if f.name == "reason" else
+                             f.type.to_pandas_dtype()) for f in POSES_SCHEMA}
+    summary = {
+        "timings_s": {**{key: round(v, 3) for key, v in loc.timings.items()},
+                      "total_s": round(elapsed, 3),
+                      "per_frame_ms": round(1000 * elapsed / max(k, 1), 1)},
+        "n_candidates_mean": round(loc.n_candidates / max(k, 1), 2),
+        "n_surviving_candidates_mean": round(loc.n_survivors / max(k, 1), 2),
+        "n_reference_images": len(index),
+        "reference": index.source,
+        "conf": conf,
+    }
+    table = _table(cols, {_META_KEY: json.dumps(summary).encode()})
+    summary = summarize(table)
+    log.info("localized %d of %d frames (%.1f %%); reasons %s; %.0f ms per frame",
+             summary["n_localized"], summary["n_frames"], 100 * summary["localized_fraction"],
+             summary["reasons"], summary["timings_s"]["per_frame_ms"])
+    return table
+
+
+# ---------------------------------------------------------------------- gap bridging
+def bridge_gaps(table: pa.Table, max_gap_s: float = 0.5, max_speed_mm_s: float = 135.0,
+                floor_mm: float = 2.0, inside: InsideFn | None = None) -> pa.Table:
+    """Interpolate the frames between two accepted poses that are close in time and space.
+
+    Between two consecutive accepted (not interpolated) rows less than ``max_gap_s`` apart whose
+    camera centres are within the speed limit (:func:`speed_limit_mm`) of each other, every
+    failed row -- whatever its reason, ``blurred`` included -- gets the interpolated pose (camera
+    centre linear in time, rotation by slerp), ``localized = True``, ``interpolated = True``,
+    ``reason`` null and ``n_inliers`` 0. Longer gaps, gaps across a jump, and (with ``inside``)
+    gaps whose interpolated centres would leave the lumen stay failed.
+
+    Returns a new table with the input's rows in the input's order and its metadata (the
+    ``localization`` summary's counts are brought up to date).
+    """
+    cols = _columns(table)
+    t = cols["t_s"]
+    order = np.argsort(t, kind="stable")
+    anchors = [i for i in order if cols["localized"][i] and not cols["interpolated"][i]]
+    pos = {i: p for p, i in enumerate(order)}
+    n_bridged = 0
+    for a, b in itertools.pairwise(anchors):
+        between = order[pos[a] + 1:pos[b]]
+        if len(between) == 0:
+            continue
+        dt = t[b] - t[a]
+        if not 0 < dt < max_gap_s:
+            continue
+        Ra, ta = qt_to_pose(np.array([cols[k][a] for k in _QT]))
+        Rb, tb = qt_to_pose(np.array([cols[k][b] for k in _QT]))
+        ca, cb = camera_center(Ra[0], ta[0]), camera_center(Rb[0], tb[0])
+        if np.linalg.norm(cb - ca) > speed_limit_mm(dt, max_speed_mm_s, floor_mm):
+            continue
+        s = np.clip((t[between] - t[a]) / dt, 0.0, 1.0)
+        centres = (1 - s)[:, None] * ca + s[:, None] * cb
+        if outside_mesh(centres, inside).any():
+            continue
+        R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([Ra[0], Rb[0]])))(s).as_matrix()
+        qt = pose_to_qt(R, -np.einsum("nij,nj->ni", R, centres))
+        for row, v in zip(between, qt):
+            for name, x in zip(_QT, v):
+                cols[name][row] = x
+            cols["localized"][row] = True
+            cols["interpolated"][row] = True
+            cols["reason"][row] = None
+            cols["n_inliers"][row] = 0
+        n_bridged += len(between)
+    out = _table(cols, table.schema.metadata)
+    if n_bridged:
+        log.info("bridged %d frames by interpolation", n_bridged)
+    return out
+
+
+# ---------------------------------------------------------------------- table helpers
+def summarize(table: pa.Table) -> dict:
+    """The ``localization`` summary of a poses table with its counts recomputed from the rows:
+    ``n_frames``, ``n_localized``, ``localized_fraction``, ``n_interpolated``, ``reasons``
+    ({reason: count} of the failed rows), plus what :func:`localize_video` stored (timings,
+    configuration)."""
+    meta = table.schema.metadata or {}
+    summary = json.loads(meta[_META_KEY]) if _META_KEY in meta else {}
+    loc = table["localized"].to_numpy(zero_copy_only=False).astype(bool)
+    interp = table["interpolated"].to_numpy(zero_copy_only=False).astype(bool)
+    reasons = [r for r in table["reason"].to_pylist() if r is not None]
+    n = table.num_rows
+    summary.update({
+        "n_frames": n,
+        "n_localized": int(loc.sum()),
+        "localized_fraction": float(loc.mean()) if n else 0.0,
+        "n_interpolated": int(interp.sum()),
+        "localized_fraction_without_interpolation": float((loc & ~interp).mean()) if n else 0.0,
+        "reasons": {r: reasons.count(r) for r in REASONS if r in reasons},
+    })
+    return summary
+
+
+def _columns(table: pa.Table) -> dict[str, np.ndarray]:
+    missing = [f.name for f in POSES_SCHEMA if f.name not in table.column_names]
+    if missing:
+        raise ValueError(f"not a poses table: missing column(s) {', '.join(missing)}")
+    cols = {}
+    for f in POSES_SCHEMA:
+        c = table[f.name]
+        if f.name == "reason":
+            cols[f.name] = np.array(c.to_pylist(), dtype=object)
+        elif f.name in _QT:
+            cols[f.name] = c.to_numpy(zero_copy_only=False).astype(np.float64).copy()
+        else:
+            cols[f.name] = c.to_numpy(zero_copy_only=False).copy()
+    return cols
+
+
+def _table(cols: dict[str, np.ndarray], metadata: dict | None) -> pa.Table:
+    """A :data:`POSES_SCHEMA` table of the columns, with ``metadata`` and an up-to-date summary."""
+    arrays = [pa.array(list(cols["reason"]) if f.name == "reason" else np.asarray(cols[f.name]),
+                       type=f.type) for f in POSES_SCHEMA]
+    table = pa.Table.from_arrays(arrays, schema=POSES_SCHEMA).replace_schema_metadata(metadata or {})
+    meta = dict(metadata or {})
+    meta[_META_KEY] = json.dumps(summarize(table)).encode()
+    return table.replace_schema_metadata(meta)
+
+
+def _reject(cols: dict[str, np.ndarray], i: int, reason: str) -> None:
+    cols["localized"][i] = False
+    cols["reason"][i] = reason
+    for name in _QT:
+        cols[name][i] = np.nan
+
+
+# ---------------------------------------------------------------------- workflow entry
+def mesh_inside(mesh: str | Path | InsideFn | None) -> InsideFn | None:
+    """An ``inside`` callable from a CT mesh PLY (through
+    :class:`calyxcheck.visibility.MeshIndex`, so that both stages agree on what is inside), or
+    the callable itself, or None."""
+    if mesh is None or callable(mesh):
+        return mesh
+    import trimesh
+
+    from .visibility import MeshIndex
+
+    path = Path(mesh)
+    if not path.is_file():
+        raise LocalizationError(f"{path}: CT mesh not found")
+    m = trimesh.load(str(path), process=False, force="mesh")
+    if len(m.faces) == 0:
+        raise LocalizationError(f"{path}: the CT mesh has no faces")
+    v = np.asarray(m.vertices, np.float64)
+    return MeshIndex.from_arrays(v, np.asarray(m.faces, np.int64), np.zeros(len(v), np.int32), [],
+                                 name=str(path)).inside
+
+
+def _frame_source(frames_dir: Path):
+    """(frames table, image folder, mask path) of a frames-stage folder."""
+    table_path = frames_dir / "frames.parquet"
+    if not table_path.is_file():
+        raise LocalizationError(f"{table_path}: frame table not found")
+    table = pq.read_table(table_path)
+    missing = {"frame", "t_s", "file", "sharpness"} - set(table.column_names)
+    if missing:
+        raise LocalizationError(f"{table_path}: missing column(s) {', '.join(sorted(missing))}")
+    meta = {k.decode(): json.loads(v) for k, v in (table.schema.metadata or {}).items()
+            if not k.startswith(b"ARROW:") and not k.startswith(b"pandas")}
+    image_dir = frames_dir / meta["image_dir"] if "image_dir" in meta else (
+        frames_dir / "images" if (frames_dir / "images").is_dir() else frames_dir)
+    mask_path = frames_dir / meta.get("mask_file", "mask.png")
+    if not mask_path.is_file():
+        raise LocalizationError(f"{mask_path}: field-stop mask not found")
+    return table, image_dir, mask_path
+
+
+def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Path,
+         out: str | Path, conf: dict | None = None, mesh: str | Path | InsideFn | None = None,
+         threads: int = 1) -> dict:
+    """Workflow entry: localize one query video and write ``poses/{video}.parquet``.
+
+    Parameters
+    ----------
+    frames_dir : the video's frames-stage folder (``frames.parquet``, ``mask.png``, images).
+    reference_dir : the phantom's ``reference/{phantom}/`` (``sfm_ct/``, ``database.db``,
+        ``keyframes.parquet``, ``reconstruction.json``).
+    intrinsics : the scope's intrinsics JSON (:meth:`Camera.load`); rescaled to the frames'
+        size when it differs.
+    out : the poses parquet to write (atomically).
+    conf : overrides of :data:`DEFAULT_CONF`.
+    mesh : the CT mesh PLY, or an ``inside`` callable, for the outside-mesh filter; None: none.
+    threads : OpenCV threads.
+
+    Returns the summary stored in the parquet's metadata (``localization`` key).
+    """
+    from .reconstruction import ReconstructionError, feature_mask
+
+    cv2.setNumThreads(int(threads))
+    conf = make_conf(conf)
+    t0 = time.perf_counter()
+    frames_dir = Path(frames_dir)
+    table, image_dir, mask_path = _frame_source(frames_dir)
+    try:
+        mask = feature_mask(mask_path)  # the same erosion as the reference's features
+    except ReconstructionError as e:
+        raise LocalizationError(str(e)) from e
+    camera = Camera.load(intrinsics)
+    h, w = mask.shape
+    if (camera.width, camera.height) != (w, h):
+        camera = camera.scaled(w, h)
+    inside = mesh_inside(mesh)
+    index = ReferenceIndex.from_dir(reference_dir, conf)
+    t_index = time.perf_counter() - t0
+
+    sharp = table["sharpness"].to_numpy().astype(float)
+    cut = conf["min_sharpness_rel"] * float(np.median(sharp)) if len(sharp) else 0.0
+    frames = table["frame"].to_numpy()
+    times = table["t_s"].to_numpy()
+    files = table["file"].to_pylist()
+
+    def source():
+        for f, t_s, name, s in zip(frames, times, files, sharp):
+            if s < cut:
+                yield int(f), float(t_s), None
+                continue
+            grey = cv2.imread(str(image_dir / name), cv2.IMREAD_GRAYSCALE)
+            if grey is None:
+                raise LocalizationError(f"{image_dir / name}: cannot read frame image")
+            yield int(f), float(t_s), grey
+
+    log.info("%s: %d frames, %d below the sharpness cut %.1f", frames_dir, len(frames),
+             int((sharp < cut).sum()), cut)
+    poses = localize_video(index, source(), camera, mask, conf, inside=inside, n_frames=len(frames))
+    if conf["max_gap_s"] > 0:
+        poses = bridge_gaps(poses, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
+                            inside=inside)
+    summary = summarize(poses)
+    summary["timings_s"]["index_s"] = round(t_index, 3)
+    summary["timings_s"]["wall_s"] = round(time.perf_counter() - t0, 3)
+    summary.update({"frames": str(frames_dir), "sharpness_cut": cut,
+                    "mesh_filter": inside is not None})
+    poses = poses.replace_schema_metadata({_META_KEY: json.dumps(summary).encode()})
+    atomic_write_parquet(poses, out)
+    log.info("%s: %.1f %% of %d frames localized (%d interpolated); %s", out,
+             100 * summary["localized_fraction"], summary["n_frames"], summary["n_interpolated"],
+             summary["reasons"])
+    return summary
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """``python -m calyxcheck.localization FRAMES_DIR REFERENCE_DIR INTRINSICS OUT [--mesh PLY]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("frames", help="frames-stage folder of the query video (frames.parquet, mask.png)")
+    ap.add_argument("reference", help="reference/{phantom}/ folder (sfm_ct/, database.db, keyframes.parquet)")
+    ap.add_argument("intrinsics", help="intrinsics JSON of the scope")
+    ap.add_argument("out", help="poses parquet to write")
+    ap.add_argument("--mesh", default=None, help="CT mesh PLY for the outside-mesh filter")
+    ap.add_argument("--conf", default=None, help="JSON object of localize settings")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    summary = main(args.frames, args.reference, args.intrinsics, args.out,
+                   json.loads(args.conf) if args.conf else None, mesh=args.mesh, threads=args.threads)
+    print(f"{summary['n_localized']}/{summary['n_frames']} frames localized -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli())
