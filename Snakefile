@@ -14,11 +14,13 @@ include: "workflow/rules/frames.smk"
 include: "workflow/rules/calibration.smk"
 include: "workflow/rules/mesh.smk"
 include: "workflow/rules/reference.smk"
+include: "workflow/rules/query.smk"
 
 
 localrules:
     all,
     reference,
+    query,
 
 
 rule all:
@@ -30,3 +32,8 @@ rule all:
 rule reference:
     input:
         reference_targets,
+
+
+rule query:
+    input:
+        query_targets,

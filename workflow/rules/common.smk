@@ -157,14 +157,58 @@ def ct_mesh(phantom):
     return f"{RESULTS}/reference/{phantom}/ct_mesh.ply"
 
 
+def query_videos():
+    """video_ids of the query videos (trainee and expert explorations), in sheet order, whose
+    phantom has reference videos to localize them against."""
+    return [v for v, row in VIDEOS.items()
+            if row["role"] == "query" and references_of(row["phantom_id"])]
+
+
+def phantom_of(wildcards):
+    return VIDEOS[wildcards.video]["phantom_id"]
+
+
+def reference_file(name):
+    """Input function: one file of the query video's phantom's reference (``reference/{phantom}``)."""
+    return lambda wildcards: f"{RESULTS}/reference/{phantom_of(wildcards)}/{name}"
+
+
+def video_intrinsics(wildcards):
+    """Intrinsics of the scope that recorded one video."""
+    return intrinsics(VIDEOS[wildcards.video]["scope_id"])
+
+
+def video_em_track(wildcards):
+    """The video's EM track, or none."""
+    return VIDEOS[wildcards.video].get("em_path") or []
+
+
+def video_gt_poses(wildcards):
+    """Synthetic ground-truth poses of one video, or none."""
+    if not GROUND_TRUTH_DIR:
+        return []
+    p = Path(GROUND_TRUTH_DIR) / "poses" / f"{wildcards.video}.parquet"
+    return str(p) if p.is_file() else []
+
+
+def annotations_file(wildcards):
+    return ANNOTATIONS_TSV or []
+
+
+def query_targets(wildcards):
+    """Stage 2 of every query video: poses, visibility, visitation, QA pictures, evaluation."""
+    return [f"{RESULTS}/{what}/{v}{ext}" for v in query_videos()
+            for what, ext in (("visitation", ".parquet"), ("evaluation", ".json"), ("qa", ""))]
+
+
 def all_targets(wildcards):
-    """Everything the workflow builds by default; later stages add their outputs here."""
+    """Everything the workflow builds by default: every stage of every video and phantom."""
     scopes = {v["scope_id"] for v in VIDEOS.values()}
     return ([frames_table(video) for video in VIDEOS] + [ct_mesh(p) for p in PHANTOMS]
-            + [intrinsics(s) for s in sorted(scopes)])
+            + [intrinsics(s) for s in sorted(scopes)] + reference_targets(wildcards)
+            + query_targets(wildcards))
 
 
 def reference_targets(wildcards):
-    """Stage 1 of every phantom that has reference videos (target rule ``reference``; not yet
-    part of ``all`` while its reconstruction is being made robust, see issue 3)."""
+    """Stage 1 of every phantom that has reference videos (target rule ``reference``)."""
     return [accuracy_json(p) for p in PHANTOMS if references_of(p)]
