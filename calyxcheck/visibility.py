@@ -425,7 +425,8 @@ def seen_vertices(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray
     _, rays_cam, min_cos = index._grid_rays(camera, grid_step_px, mask)
     face, bary, dist, dirs = index._cast(camera, R, t, rays_cam)
     ok = (face >= 0) & (dist <= max_view_depth_mm)
-    # the lumen side of the wall faces the camera: outward normal against the ray
+    # the lumen side of the wall faces the camera: the outward normal (pointing out of the
+    # lumen, away from a camera inside it) points along the ray
     ok[ok] = np.einsum("ij,ij->i", index.face_normals[face[ok]], dirs[ok]) > 0
     if not ok.any():
         return np.zeros(0, np.int64)

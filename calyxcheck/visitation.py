@@ -13,7 +13,8 @@ For one query video and every calyx of the phantom (``calyces.parquet``):
     localized are not counted as viewing time.
 ``first_seen_s``
     Time of the first frame in which the calyx was in view (same rule as dwell); null when it
-    never was. A sliver seen from the pelvis does not make a sighting.
+    never was. From the pelvis a single frame can see 20-30 % of a calyx the scope never
+    entered, so ``min_view_share`` is 0.1 by default.
 ``n_frames_in_view``
     The number of frames counted in ``dwell_s``.
 ``visited``
@@ -62,8 +63,14 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_CONF = {
     "vs_thd": 0.45,            # visited when the score is above this (the paper's mean VS_thd)
-    "min_view_share": 0.05,    # a frame has the calyx in view when it sees this share of it
-    "min_dwell_s": 0.5,        # mode "dwell": also in view at least this long, s
+    # a frame has the calyx in view when it sees this share of it; with 0.05 every calyx seen
+    # from the pelvis was "in view" for >= 1.5 s and the dwell rule caught nothing
+    "min_view_share": 0.1,
+    # mode "dwell": also in view at least this long, s. On ground-truth poses of the demo
+    # cohort (8 videos, 40 annotated calyces) glances were in view <= 2.07 s and visits
+    # >= 3.07 s at share 0.1; 2.5 s is the middle of that gap. Threshold calibration should
+    # learn it from a lab's own annotations.
+    "min_dwell_s": 2.5,
     "mode": "dwell",           # "paper": score only; "dwell": score and dwell time
     "use_interpolated": True,  # count frames whose pose was interpolated by the localization
 }

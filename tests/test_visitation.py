@@ -154,8 +154,9 @@ def test_dwell_mode_rejects_a_high_scoring_glance_that_paper_mode_accepts():
                  for k, f in enumerate(range(10, 20))],
             30: [(2, [1, 2, 3, 4])]}
     vis, poses, calyces = constructed(seen)
-    paper = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {"mode": "paper"}))
-    dwell = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {"mode": "dwell"}))
+    base = {"min_view_share": 0.05, "min_dwell_s": 0.5}  # the mechanism, not the defaults
+    paper = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "mode": "paper"}))
+    dwell = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "mode": "dwell"}))
     assert frame_interval_s(poses) == pytest.approx(0.1)
     assert paper[10]["score"] == pytest.approx(0.6) and paper[20]["score"] == pytest.approx(0.5)
     assert paper[10]["dwell_s"] == pytest.approx(0.3) and paper[20]["dwell_s"] == pytest.approx(1.0)
@@ -166,7 +167,7 @@ def test_dwell_mode_rejects_a_high_scoring_glance_that_paper_mode_accepts():
     assert not paper[30]["visited"]
     assert paper[10]["first_seen_s"] == pytest.approx(0.4)
     # a frame that sees less than min_view_share adds to the score but not to the dwell
-    high = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {"min_view_share": 0.15}))
+    high = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "min_view_share": 0.15}))
     assert high[20]["n_frames_in_view"] == 0 and high[20]["first_seen_s"] is None
     assert high[20]["score"] == pytest.approx(0.5) and not high[20]["visited"]
     assert high[10]["n_frames_in_view"] == 3
@@ -175,7 +176,7 @@ def test_dwell_mode_rejects_a_high_scoring_glance_that_paper_mode_accepts():
 def test_classify_thresholds():
     scores = np.array([0.45, 0.46, 0.9, 0.9, 0.1])
     dwell = np.array([5.0, 5.0, 0.5, 0.49, 9.0])
-    assert classify(scores, dwell).tolist() == [False, True, True, False, False]
+    assert classify(scores, dwell, {"min_dwell_s": 0.5}).tolist() == [False, True, True, False, False]
     assert classify(scores, dwell, {"mode": "paper"}).tolist() == [False, True, True, True, False]
     assert classify(scores, dwell, {"vs_thd": 0.05, "min_dwell_s": 0.0}).all()
     with pytest.raises(ValueError, match="mode"):
@@ -188,8 +189,9 @@ def test_a_calyx_seen_only_in_interpolated_frames():
     vis, poses, calyces = constructed({20: [(f, list(range(10 * f, 10 * f + 10)))
                                             for f in range(8)]},
                                       interpolated=set(range(8)))
-    on = rows_by_calyx(visitation_table(vis, poses, calyces, "v"))
-    off = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {"use_interpolated": False}))
+    base = {"min_dwell_s": 0.5}  # 8 frames at 10 fps
+    on = rows_by_calyx(visitation_table(vis, poses, calyces, "v", base))
+    off = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "use_interpolated": False}))
     assert on[20]["score"] == pytest.approx(0.8) and on[20]["visited"]
     assert off[20]["score"] == 0.0 and off[20]["dwell_s"] == 0.0
     assert off[20]["first_seen_s"] is None and not off[20]["visited"]

@@ -509,16 +509,20 @@ properties:
         maximum: 1
         default: 0.45
       min_view_share:
-        description: A frame has the calyx in view when it sees this share of its vertices.
+        description: >-
+          A frame has the calyx in view when it sees this share of its vertices (from the
+          pelvis one frame can see 20-30 % of a calyx never entered).
         type: number
         minimum: 0
         maximum: 1
-        default: 0.05
+        default: 0.1
       min_dwell_s:
-        description: Mode `dwell` also needs the calyx in view this long (s).
+        description: >-
+          Mode `dwell` also needs the calyx in view this long (s); 2.5 s is the middle of the
+          gap between glances (<= 2.07 s) and visits (>= 3.07 s) on the demo's ground truth.
         type: number
         minimum: 0
-        default: 0.5
+        default: 2.5
       mode:
         description: "`paper`: score only; `dwell`: score and dwell time."
         type: string
