@@ -171,7 +171,9 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     extractor = make_extractor(conf["features"])
     keyframes: list[tuple[str, int, Features]] = []
     videos: list[str] = []
+    n_frames = 0
     for fs in frame_sets:
+        n_frames += pq.read_metadata(fs.table).num_rows
         kf = select_keyframes(fs, extractor, conf)
         keyframes += kf
         videos += [fs.video_id] * len(kf)
@@ -259,6 +261,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     atomic_write_parquet(tab, out_dir / "keyframes.parquet")
     frac = len(registered) / len(keyframes)
     summary = {
+        "n_frames": n_frames,
         "n_keyframes": len(keyframes),
         "n_pairs": len(pairs),
         "n_verified_pairs": n_verified,
