@@ -104,17 +104,15 @@ def match(d1: np.ndarray, d2: np.ndarray, ratio: float = 0.85, mutual: bool = Tr
     if len(d1) < 2 or len(d2) < 2:
         return np.zeros((0, 2), np.int32)
     sim = d1 @ d2.T
-    nn12 = np.argpartition(-sim, 1, axis=1)[:, :2]
-    s12 = np.take_along_axis(sim, nn12, axis=1)
-    first = np.where(s12[:, 0] >= s12[:, 1], 0, 1)
-    best = np.take_along_axis(nn12, first[:, None], axis=1)[:, 0]
-    s_best = np.take_along_axis(s12, first[:, None], axis=1)[:, 0]
-    s_second = np.take_along_axis(s12, 1 - first[:, None], axis=1)[:, 0]
-    dist_best = np.sqrt(np.maximum(2 - 2 * s_best, 0))
-    dist_second = np.sqrt(np.maximum(2 - 2 * s_second, 0))
-    keep = dist_best < ratio * dist_second
+    rows = np.arange(len(d1))
+    best = np.argmax(sim, axis=1)
+    col_best = np.argmax(sim, axis=0) if mutual else None
+    s_best = sim[rows, best]
+    sim[rows, best] = -np.inf          # the second-best similarity is the row max without it
+    s_second = sim.max(axis=1)
+    keep = np.sqrt(np.maximum(2 - 2 * s_best, 0)) < ratio * np.sqrt(np.maximum(2 - 2 * s_second, 0))
     if mutual:
-        keep &= np.argmax(sim, axis=0)[best] == np.arange(len(d1))
+        keep &= col_best[best] == rows
     idx = np.nonzero(keep)[0]
     return np.stack([idx, best[idx]], axis=1).astype(np.int32)
 

@@ -96,6 +96,7 @@ DEFAULT_CONF = {
     "prior_k": 5,                # plus the reference images nearest the last accepted pose
     "vocabulary_size": 64,       # VLAD words (trained on the reference descriptors)
     "vocabulary_samples": 10000,  # descriptors sampled to train it (k-means++ cost grows with it)
+    "max_survivors": 4,          # stop matching once this many candidates survived (0: all)
     "min_inliers": 15,           # essential-matrix inliers for a candidate to survive
     "min_inlier_ratio": 0.25,    # ... and inliers / matches
     "ransac_px": 1.0,            # essential-matrix RANSAC threshold, px (undistorted)
@@ -470,17 +471,22 @@ class _Localizer:
         if len(q) < conf["min_features"]:
             return _FrameResult("too_few_features")
 
-        cand = list(top_k(index.vocabulary.vlad(qdesc)[None], index.vlad, int(conf["retrieval_k"]))[0]) \
+        retrieved = list(top_k(index.vocabulary.vlad(qdesc)[None], index.vlad, int(conf["retrieval_k"]))[0]) \
             if conf["retrieval_k"] > 0 else []
-        if prior_centre is not None:
-            cand += [i for i in index.nearest(prior_centre, int(conf["prior_k"])) if i not in cand]
+        # the temporal prior first: next to the last accepted pose the reference frames almost
+        # always survive, so max_survivors is reached after a few candidates
+        cand = [] if prior_centre is None else [int(i) for i in index.nearest(prior_centre, int(conf["prior_k"]))]
+        cand += [int(i) for i in retrieved if int(i) not in cand]
         t2 = time.perf_counter()
         self.timings["retrieval_s"] += t2 - t1
 
         # steps 3-4: matching, the essential-matrix filter, and 2D-3D correspondences
         corr_q, corr_p, weight = [], [], []
+        tried = 0
         for i in cand:
-            i = int(i)
+            if conf["max_survivors"] and len(corr_q) >= conf["max_survivors"]:
+                break
+            tried += 1
             m = match(qdesc, descriptors_from_uint8(index.descriptors[i]),
                       self.fconf["ratio"], self.fconf["mutual"])
             if len(m) < conf["min_inliers"]:
@@ -497,7 +503,7 @@ class _Localizer:
             corr_q.append(m[has, 0])
             corr_p.append(pid[has])
             weight.append(np.full(int(has.sum()), n_inl))
-        self.n_candidates += len(cand)
+        self.n_candidates += tried
         t3 = time.perf_counter()
         self.timings["matching_s"] += t3 - t2
         if not corr_q:

@@ -428,6 +428,13 @@ properties:
         type: integer
         minimum: 100
         default: 10000
+      max_survivors:
+        description: >-
+          Stop matching a query frame once this many reference frames passed the
+          essential-matrix filter (the temporal-prior frames are tried first); 0 tries all.
+        type: integer
+        minimum: 0
+        default: 4
       min_inliers:
         description: Essential-matrix inliers a retrieved reference frame needs to be used.
         type: integer
