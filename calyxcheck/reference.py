@@ -45,15 +45,28 @@ def camera_centres(rec) -> dict[str, np.ndarray]:
 
 
 def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, conf: dict,
-                  manual: dict | None = None) -> dict:
+                  manual: dict | None = None, keyframes: str | None = None) -> dict:
     """Similarity ``ct_from_sfm`` of one phantom's model, and the model in CT millimetres.
 
     ``manual`` (from the config's ``register.manual.<phantom>``) holds either ``matrix`` (4×4)
     or ``landmarks`` {``sfm``: (p, 3), ``ct``: (p, 3)}; it overrides the automatic
     initialisation.
+
+    With ``conf['piecewise']`` (default) and the keyframe table, the global similarity is only
+    the starting point: :func:`calyxcheck.refine.refine_piecewise` then corrects the model piece
+    by piece against the CT wall (scale drift, breaks at ridge crossings), and the trust checks
+    (``min_fitness``, ``max_outside_fraction``) apply to the corrected model. ``ct_from_sfm``
+    stays the global similarity; ``sfm_ct/`` is the corrected model.
     """
     import pycolmap
 
+    from .refine import refine_piecewise
+    from .registration import DEFAULT_CONF as REG_DEFAULTS
+    from .registration import RegistrationError
+
+    conf = dict(conf)
+    piecewise = bool(conf.pop("piecewise", True)) and keyframes is not None
+    piecewise_conf = conf.pop("piecewise_options", None) or {}
     rec = pycolmap.Reconstruction(sfm_dir)
     pts = model_points(rec)
     verts, faces = load_mesh(mesh_ply)
@@ -65,17 +78,37 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
             landmarks = (np.asarray(manual["landmarks"]["sfm"], float),
                          np.asarray(manual["landmarks"]["ct"], float))
     reg_conf = {k: v for k, v in conf.items() if k != "manual"}
+    checks = {**REG_DEFAULTS, **reg_conf}
+    if piecewise:
+        # the best global hypothesis, judged after the piecewise correction rather than now
+        reg_conf = {**reg_conf, "min_fitness": 0.0, "max_rmse_mm": 1e9, "max_outside_fraction": 1.0}
     result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
     T = np.asarray(result["ct_from_sfm"], float)
     scale, R, t = similarity_parts(T)
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))
+    if piecewise:
+        rec, report = refine_piecewise(rec, verts, faces, keyframes, piecewise_conf)
+        after = report["after"]
+        result["piecewise"] = report
+        result["fitness_global"], result["fitness"] = result["fitness"], after["fitness"]
+        result["outside_fraction_global"] = result.get("outside_fraction")
+        result["outside_fraction"] = after["outside_fraction"]
+        if after["fitness"] < checks["min_fitness"] or after["outside_fraction"] > checks["max_outside_fraction"]:
+            raise RegistrationError(
+                f"{sfm_dir}: registration to {mesh_ply} is not trustworthy even after the "
+                f"piecewise correction: fitness {after['fitness']:.3f} (need >= "
+                f"{checks['min_fitness']}), {after['outside_fraction']:.3f} of points clearly "
+                f"outside the lumen (need <= {checks['max_outside_fraction']}); the reference "
+                f"videos may not cover the phantom, or need a manual initial transform "
+                f"(register.manual)")
     out_model = Path(out_model)
     shutil.rmtree(out_model, ignore_errors=True)
     out_model.mkdir(parents=True)
     rec.write(out_model)
     atomic_write_json(out_json, result)
-    log.info("registered %d points: scale %.4f, fitness %.3f, RMSE %.3f mm (%s)", len(pts), scale,
-             result["fitness"], result["inlier_rmse_mm"], result["method"])
+    log.info("registered %d points: scale %.4f, fitness %.3f, RMSE %.3f mm (%s%s)", len(pts), scale,
+             result["fitness"], result["inlier_rmse_mm"], result["method"],
+             ", piecewise" if piecewise else "")
     return result
 
 
@@ -114,7 +147,10 @@ def accuracy_main(model_ct: str, mesh_ply: str, reconstruction_json: str, keyfra
         "registered_fraction": summary["registered_fraction"],
         "n_keyframes": summary["n_keyframes"],
         **acc,
-        "reprojection_px": float(rec.compute_mean_reprojection_error()),
+        # the SfM model's own mean reprojection error; the piecewise correction to CT trades
+        # some of it for metric accuracy, which reprojection_px_ct shows
+        "reprojection_px": summary["reprojection_px"],
+        "reprojection_px_ct": float(rec.compute_mean_reprojection_error()),
     }
     kf = pq.read_table(keyframes).to_pylist()
     centres = camera_centres(rec)

@@ -1,4 +1,5 @@
-"""Snakemake script of rule ``register``: SfM model -> similarity to the CT mesh, model in mm."""
+"""Snakemake script of rule ``register``: SfM model -> similarity to the CT mesh, piecewise
+correction, model in CT mm."""
 
 from calyxcheck.io import run_logged
 from calyxcheck.reference import register_main
@@ -13,4 +14,5 @@ run_logged(
     snakemake.output.model,  # noqa: F821
     conf=snakemake.params.conf,  # noqa: F821
     manual=snakemake.params.manual,  # noqa: F821
+    keyframes=snakemake.input.keyframes,  # noqa: F821
 )

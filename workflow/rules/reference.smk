@@ -1,5 +1,6 @@
 # Stage 'reference' (paper's stage 1): each phantom's reference videos -> a COLMAP model
-# (reconstruct), registered to the CT mesh as a similarity transform (register), and its
+# (reconstruct), registered to the CT mesh as a similarity transform then corrected piece by
+# piece against the CT wall (register; calyxcheck/refine.py), and its
 # accuracy against the CT and, where they exist, EM tracks and ground-truth poses (accuracy).
 # See calyxcheck/reconstruction.py, calyxcheck/registration.py and calyxcheck/accuracy.py.
 
@@ -37,6 +38,7 @@ rule register:
     input:
         model=f"{RESULTS}/reference/{{phantom}}/sfm",
         mesh=f"{RESULTS}/reference/{{phantom}}/ct_mesh.ply",
+        keyframes=f"{RESULTS}/reference/{{phantom}}/keyframes.parquet",
     output:
         registration=f"{RESULTS}/reference/{{phantom}}/registration.json",
         model=directory(f"{RESULTS}/reference/{{phantom}}/sfm_ct"),

@@ -347,6 +347,17 @@ properties:
         description: Add FPFH + RANSAC global registrations to the rotation hypotheses.
         type: boolean
         default: true
+      piecewise:
+        description: >-
+          After the global similarity, correct the model piece by piece against the CT wall
+          (calyxcheck/refine.py): scale drift along the videos and breaks where the scope swings
+          past a ridge. The trust checks then apply to the corrected model.
+        type: boolean
+        default: true
+      piecewise_options:
+        description: Overrides of calyxcheck.refine.DEFAULT_CONF (segment length, weights, ...).
+        type: object
+        default: {}
       refine:
         description: Refine a manual initial transform by scaled ICP (false uses it as given).
         type: boolean

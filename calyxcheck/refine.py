@@ -1,0 +1,609 @@
+"""CT-guided piecewise similarity correction of a reference SfM model (prototype).
+
+A single similarity to CT cannot fix a model whose scale drifts along the trajectory, or one
+with a "break": where the scope swings close past a ridge, tracks last 2–3 keyframes, and the
+mapper continues with a piece displaced by tens of millimetres (the camera centre then jumps
+~100× the median step between two consecutive keyframes). This module corrects such a model,
+already mapped into CT by a global similarity, piece by piece against the CT wall:
+
+1. **runs**: each video's registered keyframes, in frame order, cut where the camera centre
+   steps more than ``jump_factor`` × the video's median step (a mapping break, not motion);
+2. **groups**: runs that share many 3D points (co-visibility) move together; the largest group
+   (the *anchor*) is re-registered to the mesh on its own points by
+   :func:`calyxcheck.registration.register_to_mesh` (its global search, thresholds loosened:
+   the acceptance is reported, not enforced) when the input fit is poor;
+3. **placement** of every other group: a calyx piece alone fits into the wrong calyx equally
+   well, so it is placed by the temporal continuity across its breaks (the keyframes on both
+   sides of a break are a few mm apart in reality) plus the wall: rotation hypotheses about
+   the break points × a few scales, each refined by the anchored ICP below, scored by the
+   median wall distance, the fraction of points outside the lumen and the anchor residual;
+4. **segments**: each run is split into overlapping windows of ``segment_keyframes``; each
+   gets a similarity ``S_j`` (initialised from its group's), and all are refined jointly
+   (Jacobi iterations) by weighted Umeyama on: closest wall points of the 3D points mainly seen
+   by the segment (Cauchy weights, cut-off), the camera centres shared with overlapping segments
+   (must map where the neighbour maps them), the centres across breaks (weaker), and a weak
+   prior to the current transform;
+5. **apply**: every image by a blend of its segments' similarities (triangular weights within
+   the segment), every 3D point by the blend over the segments that observe it (weights: the
+   observation counts), so that neighbouring pieces stay continuous; optionally a bundle
+   adjustment with fixed intrinsics.
+
+Ground truth is not used. Distances are in CT millimetres.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import time
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from .io import merge_conf
+from .registration import (
+    RegistrationError,
+    apply_similarity,
+    raycasting_scene,
+    register_to_mesh,
+    similarity_parts,
+    voxel_subsample,
+)
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_CONF = {
+    "jump_factor": 20.0,            # a camera step this many median steps long is a break
+    "segment_keyframes": 30,        # keyframes per segment
+    "segment_overlap": 10,          # keyframes shared by consecutive segments of a run
+    "group_share_fraction": 0.05,   # runs sharing this fraction of the smaller's points: a group
+    "reregister_anchor": "auto",    # re-register the largest group: True | False | "auto"
+    "reregister_below_fitness": 0.85,  # "auto": only if the input fit has a lower fitness ...
+    "reregister_above_outside": 0.05,  # ... or a larger outside fraction
+    "registration": {},             # overrides of registration.DEFAULT_CONF for that step
+    "place_groups": True,           # place the other groups from their breaks + the wall
+    "place_scale_ratio": 1.2,       # placement scales: the anchor's correction ×/÷ this, and ×1
+    "place_iterations": 10,         # anchored ICP iterations per cut-off and hypothesis
+    "place_distances_mm": [8.0, 4.0, 2.0],  # coarse-to-fine cut-offs of the placement ICP
+    "place_points": 800,            # points per placement hypothesis (random subset)
+    "max_scale_change": 1.5,        # a placement hypothesis whose scale runs this far is dropped
+    "iterations": 40,               # joint segment iterations (at most)
+    "tolerance_mm": 0.002,          # ... stopping when no camera centre moves more than this
+    "min_track": 3,                 # 3D points used against the wall: track length ...
+    "max_error_px": 2.0,            # ... and reprojection error
+    "voxel_mm": 0.5,                # points thinned to one per voxel (after the first mapping)
+    "max_points_per_segment": 1500,  # and at most this many per segment (random subset)
+    "robust_mm": 1.0,               # Cauchy scale of the wall residuals
+    "max_distance_mm": 4.0,         # wall residuals beyond this get no weight
+    "continuity_weight": 0.5,       # shared-camera pairs' total weight / the data weight
+    "jump_weight": 0.2,             # break pairs' total weight / the data weight (per segment)
+    "prior_weight": 0.05,           # prior pairs' total weight / the data weight
+    "min_points": 20,               # segments with fewer wall points keep continuity + prior only
+    "outside_margin_mm": 1.5,       # a point this far outside the wall is clearly outside
+    "outside_weight_mm": 10.0,      # score penalty per unit outside fraction (placement)
+    "anchor_weight_mm": 0.2,        # score penalty per mm of mean break residual (placement)
+    "max_error_after_px": 8.0,      # points reprojecting worse after the correction are deleted
+    "refine_points": True,          # re-solve the 3D points with the corrected poses held fixed
+    "min_tri_angle_deg": 1.5,       # ... then drop points whose rays meet at less than this
+    "bundle_adjust": False,         # full bundle adjustment (intrinsics fixed): it re-drifts
+    "ba_iterations": 50,
+    "num_threads": 1,
+    "seed": 0,
+}
+
+
+# ---------------------------------------------------------------------- small helpers
+def weighted_umeyama(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted least-squares similarity ``dst ≈ s R src + t`` as a (4, 4) matrix.
+
+    Raises ValueError for fewer than 3 weighted pairs or degenerate (collinear) points.
+    """
+    src, dst, w = np.asarray(src, float), np.asarray(dst, float), np.asarray(w, float)
+    keep = w > 0
+    if keep.sum() < 3:
+        raise ValueError("weighted_umeyama needs at least 3 pairs of positive weight")
+    src, dst, w = src[keep], dst[keep], w[keep] / w[keep].sum()
+    mu_s, mu_d = w @ src, w @ dst
+    xs, xd = src - mu_s, dst - mu_d
+    cov = (xd * w[:, None]).T @ xs
+    U, d, Vt = np.linalg.svd(cov)
+    var_s = float(w @ np.sum(xs * xs, axis=1))
+    if var_s <= 0.0 or d[1] <= 1e-9 * max(d[0], 1e-300):
+        raise ValueError("weighted_umeyama: the points are collinear or coincident")
+    S = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2] = -1.0
+    R = U @ np.diag(S) @ Vt
+    s = float(np.sum(d * S) / var_s)
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = mu_d - s * R @ mu_s
+    return T
+
+
+def _sim(s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = s * R
+    T[:3, 3] = t
+    return T
+
+
+class _Wall:
+    """Closest-point and signed-distance queries on the CT mesh."""
+
+    def __init__(self, vertices, faces):
+        self.scene = raycasting_scene(vertices, faces)
+
+    def closest(self, pts: np.ndarray) -> np.ndarray:
+        q = o3d.core.Tensor(np.asarray(pts, np.float32))
+        return self.scene.compute_closest_points(q)["points"].numpy().astype(float)
+
+    def signed(self, pts: np.ndarray) -> np.ndarray:
+        q = o3d.core.Tensor(np.asarray(pts, np.float32))
+        return self.scene.compute_signed_distance(q).numpy().astype(float)
+
+
+def _keyframe_rows(keyframes_table) -> list[dict]:
+    if isinstance(keyframes_table, (str, bytes)) or hasattr(keyframes_table, "__fspath__"):
+        import pyarrow.parquet as pq
+        keyframes_table = pq.read_table(keyframes_table)
+    if hasattr(keyframes_table, "to_pylist"):
+        keyframes_table = keyframes_table.to_pylist()
+    rows = list(keyframes_table)
+    for r in rows[:1]:
+        missing = {"video_id", "frame", "name"} - set(r)
+        if missing:
+            raise ValueError(f"keyframes table lacks the columns {sorted(missing)}")
+    return rows
+
+
+def _quality(wall: _Wall, pts: np.ndarray, conf: dict) -> dict:
+    d = wall.signed(pts)
+    return {"fitness": float(np.mean(np.abs(d) <= 1.0)),
+            "median_distance_mm": float(np.median(np.abs(d))),
+            "outside_fraction": float(np.mean(d > conf["outside_margin_mm"]))}
+
+
+# ---------------------------------------------------------------------- structure
+def _structure(rec, rows: list[dict], conf: dict) -> dict:
+    """Runs, segments, groups, breaks and the point -> segment bookkeeping."""
+    name2id = {img.name: iid for iid, img in rec.images.items() if img.has_pose}
+    centre = {iid: np.asarray(rec.images[iid].projection_center(), float) for iid in name2id.values()}
+    runs, breaks = [], []            # runs: list of image-id lists; breaks: (img_a, img_b)
+    videos = sorted({r["video_id"] for r in rows})
+    for video in videos:
+        vr = sorted((r for r in rows if r["video_id"] == video and r["name"] in name2id),
+                    key=lambda r: r["frame"])
+        ids = [name2id[r["name"]] for r in vr]
+        if not ids:
+            continue
+        if len(ids) < 3:
+            runs.append(ids)
+            continue
+        c = np.array([centre[i] for i in ids])
+        step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+        med = float(np.median(step))
+        cuts = np.where(step > conf["jump_factor"] * max(med, 1e-12))[0]
+        bounds = [0, *(cuts + 1).tolist(), len(ids)]
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            runs.append(ids[a:b])
+        breaks += [(ids[k], ids[k + 1]) for k in cuts.tolist()]
+    run_of = {i: k for k, run in enumerate(runs) for i in run}
+
+    # segments: overlapping windows of each run; member weights are triangular
+    L, O = int(conf["segment_keyframes"]), int(conf["segment_overlap"])
+    if L < 2 or not 0 <= O < L:
+        raise ValueError(f"need segment_keyframes >= 2 and 0 <= segment_overlap < it, got {L}, {O}")
+    segments, seg_run = [], []
+    for k, run in enumerate(runs):
+        n = len(run)
+        if n <= L:
+            starts = [0]
+        else:
+            m = int(math.ceil((n - L) / (L - O)))
+            starts = np.round(np.linspace(0, n - L, m + 1)).astype(int).tolist()
+        for a in starts:
+            segments.append(run[a:a + L])
+            seg_run.append(k)
+    img_segs: dict[int, list[tuple[int, float]]] = collections.defaultdict(list)
+    for j, seg in enumerate(segments):
+        n = len(seg)
+        for pos, iid in enumerate(seg):
+            w = 1.0 - abs((pos + 0.5) / n - 0.5) * 2.0 + 1e-3   # triangular, > 0 at the ends
+            img_segs[iid].append((j, w))
+
+    # points: observation counts per segment (an image counts for each of its segments)
+    pids, obs = [], []
+    share = collections.Counter()
+    run_pts = collections.Counter()
+    for pid, p in rec.points3D.items():
+        cnt = collections.Counter()
+        rcnt = set()
+        for el in p.track.elements:
+            iid = el.image_id
+            if iid not in run_of:
+                continue
+            rcnt.add(run_of[iid])
+            for j, w in img_segs[iid]:
+                cnt[j] += 1
+        if not cnt:
+            continue
+        pids.append(pid)
+        obs.append(cnt)
+        for a in rcnt:
+            run_pts[a] += 1
+            for b in rcnt:
+                if a < b:
+                    share[(a, b)] += 1
+
+    # groups: union-find over runs sharing enough points
+    parent = list(range(len(runs)))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+    for (a, b), n in share.items():
+        if n >= conf["group_share_fraction"] * max(1, min(run_pts[a], run_pts[b])):
+            parent[find(a)] = find(b)
+    roots = sorted({find(k) for k in range(len(runs))})
+    group_of_run = [roots.index(find(k)) for k in range(len(runs))]
+    return {"runs": runs, "breaks": breaks, "segments": segments, "seg_run": seg_run,
+            "img_segs": dict(img_segs), "pids": pids, "obs": obs, "centre": centre,
+            "group_of_run": group_of_run, "n_groups": len(roots), "run_points": run_pts}
+
+
+# ---------------------------------------------------------------------- anchored ICP
+def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.ndarray,
+                  anchors_dst: np.ndarray, conf: dict, iterations: int,
+                  distances: list[float] | None = None) -> np.ndarray | None:
+    """ICP of the points X (current CT coords) with break anchors, from the correction T;
+    None if the scale runs more than ``max_scale_change`` from the start (collapse)."""
+    wa = float(conf["jump_weight"])
+    s0 = similarity_parts(T)[0]
+    cutoffs = [conf["max_distance_mm"]] if not distances else list(distances)
+    for it in range(iterations * len(cutoffs)):
+        cut = cutoffs[it // iterations]
+        Y = apply_similarity(T, X)
+        cp = wall.closest(Y)
+        d = np.linalg.norm(Y - cp, axis=1)
+        w = 1.0 / (1.0 + (d / max(conf["robust_mm"], cut / 4.0)) ** 2)
+        w[d > cut] = 0.0
+        src, dst, ww = [X], [cp], [w]
+        if len(anchors_src):
+            src.append(anchors_src)
+            dst.append(anchors_dst)
+            ww.append(np.full(len(anchors_src), wa * max(w.sum(), 1.0) / len(anchors_src)))
+        try:
+            T_new = weighted_umeyama(np.concatenate(src), np.concatenate(dst), np.concatenate(ww))
+        except ValueError:
+            break
+        s, _, _ = similarity_parts(T_new)
+        if not s0 / conf["max_scale_change"] < s < s0 * conf["max_scale_change"]:
+            return None
+        T = T_new
+    return T
+
+
+def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_dst: np.ndarray,
+                 T_init: np.ndarray, s_ref: float, conf: dict,
+                 rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """Best correction of one group from rotation hypotheses about its break points."""
+    if len(X) > conf["place_points"]:
+        X = X[rng.choice(len(X), int(conf["place_points"]), replace=False)]
+    c_src = anchors_src.mean(axis=0)
+    c_dst = anchors_dst.mean(axis=0)
+    _, R0, _ = similarity_parts(T_init)
+    rots = [np.eye(3)] + [G for G in Rotation.create_group("I").as_matrix()
+                          if not np.allclose(G, np.eye(3))]
+    r = float(conf["place_scale_ratio"])
+    scales = [s_ref, s_ref * r, s_ref / r]
+    best = None
+    for G in rots:
+        for s in scales:
+            R = G @ R0
+            T = _sim(s, R, c_dst - s * R @ c_src)
+            T = _anchored_icp(wall, X, T, anchors_src, anchors_dst, conf,
+                              int(conf["place_iterations"]), conf["place_distances_mm"])
+            if T is None:
+                continue
+            Y = apply_similarity(T, X)
+            q = _quality(wall, Y, conf)
+            res = float(np.mean(np.linalg.norm(apply_similarity(T, anchors_src) - anchors_dst,
+                                               axis=1)))
+            score = (q["median_distance_mm"] + conf["outside_weight_mm"] * q["outside_fraction"]
+                     + conf["anchor_weight_mm"] * res)
+            if best is None or score < best[0]:
+                best = (score, T, {**q, "anchor_residual_mm": res, "score": score})
+    if best is None:
+        return None, {"collapsed": True}
+    # the winner, refined longer
+    T = _anchored_icp(wall, X, best[1], anchors_src, anchors_dst, conf,
+                      3 * int(conf["place_iterations"]))
+    return (best[1] if T is None else T), best[2]
+
+
+# ---------------------------------------------------------------------- the stage
+def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, keyframes_table,
+                     conf: dict | None = None):
+    """Correct a CT-registered SfM model piecewise against the CT wall.
+
+    Parameters
+    ----------
+    rec : pycolmap.Reconstruction
+        The model already mapped into CT (mm) by a global similarity. Modified in place.
+    mesh_vertices : (m, 3) float, mm
+    mesh_faces : (k, 3) int
+    keyframes_table : pyarrow.Table | list of dicts | path of a parquet
+        With ``video_id``, ``frame``, ``name`` (the image names of ``rec``).
+    conf : dict, optional
+        Overrides of :data:`DEFAULT_CONF`.
+
+    Returns
+    -------
+    rec : pycolmap.Reconstruction
+        The same object, corrected.
+    report : dict
+        Structure (runs, breaks, groups, segments), the placement of each group, per-segment
+        scales, iterations, wall quality before and after, run time.
+    """
+    t0 = time.perf_counter()
+    conf = merge_conf(DEFAULT_CONF, conf, "refine")
+    rng = np.random.default_rng(int(conf["seed"]))
+    wall = _Wall(mesh_vertices, mesh_faces)
+    rows = _keyframe_rows(keyframes_table)
+    st = _structure(rec, rows, conf)
+    segments, img_segs, centre = st["segments"], st["img_segs"], st["centre"]
+    nseg = len(segments)
+    if nseg == 0:
+        raise ValueError("no registered keyframe of the table is in the model")
+    seg_group = [st["group_of_run"][st["seg_run"][j]] for j in range(nseg)]
+
+    # wall points per segment (majority), thinned
+    good = {pid for pid, p in rec.points3D.items()
+            if p.track.length() >= conf["min_track"] and p.error <= conf["max_error_px"]}
+    xyz = {pid: np.asarray(rec.points3D[pid].xyz, float) for pid in st["pids"]}
+    seg_pts: list[list[int]] = [[] for _ in range(nseg)]
+    for pid, cnt in zip(st["pids"], st["obs"]):
+        if pid in good:
+            seg_pts[cnt.most_common(1)[0][0]].append(pid)
+    Xs = []
+    for j in range(nseg):
+        P = np.array([xyz[p] for p in seg_pts[j]]).reshape(-1, 3)
+        if len(P):
+            P = voxel_subsample(P, conf["voxel_mm"])
+        if len(P) > conf["max_points_per_segment"]:
+            P = P[rng.choice(len(P), int(conf["max_points_per_segment"]), replace=False)]
+        Xs.append(P)
+    all_good = np.array([xyz[p] for p in good if p in xyz]).reshape(-1, 3)
+    before = _quality(wall, all_good, conf)
+    report = {"n_runs": len(st["runs"]), "run_lengths": [len(r) for r in st["runs"]],
+              "n_breaks": len(st["breaks"]), "n_groups": st["n_groups"], "n_segments": nseg,
+              "before": before}
+
+    # ---- groups: anchor re-registration and placement
+    T_group = [np.eye(4) for _ in range(st["n_groups"])]
+    gpts = collections.defaultdict(list)
+    for j in range(nseg):
+        gpts[seg_group[j]].append(Xs[j])
+    gpts = {g: np.concatenate(v) for g, v in gpts.items()}
+    anchor = max(gpts, key=lambda g: len(gpts[g]))
+    report["anchor_group"] = int(anchor)
+    redo = conf["reregister_anchor"]
+    q_anchor = _quality(wall, gpts[anchor], conf)
+    if redo == "auto":
+        redo = (q_anchor["fitness"] < conf["reregister_below_fitness"]
+                or q_anchor["outside_fraction"] > conf["reregister_above_outside"])
+    report["anchor_input_quality"] = q_anchor
+    if redo:
+        reg_conf = {"min_fitness": 0.0, "max_rmse_mm": 1e9, "max_outside_fraction": 1.0,
+                    **conf["registration"]}
+        try:
+            res = register_to_mesh(gpts[anchor], mesh_vertices, mesh_faces, reg_conf,
+                                   seed=int(conf["seed"]))
+            T_group[anchor] = np.asarray(res["ct_from_sfm"], float)
+            report["anchor_registration"] = {k: v for k, v in res.items() if k != "ct_from_sfm"}
+        except RegistrationError as exc:   # keep the input's global similarity
+            report["anchor_registration"] = {"error": str(exc)}
+    s_ref = similarity_parts(T_group[anchor])[0]
+
+    placed = {anchor}
+    report["placement"] = {}
+    if conf["place_groups"]:
+        pending = set(range(st["n_groups"])) - placed
+        while pending:
+            progress = False
+            for g in sorted(pending):
+                src, dst = [], []
+                for a, b in st["breaks"]:
+                    ga = st["group_of_run"][_run_index(st, a)]
+                    gb = st["group_of_run"][_run_index(st, b)]
+                    for me, other, im_me, im_other in ((ga, gb, a, b), (gb, ga, b, a)):
+                        if me == g and other in placed:
+                            src.append(centre[im_me])
+                            dst.append(apply_similarity(T_group[other], centre[im_other][None])[0])
+                if not src or len(gpts.get(g, ())) < conf["min_points"]:
+                    continue
+                T, info = _place_group(wall, gpts[g], np.array(src), np.array(dst),
+                                       T_group[anchor], s_ref, conf, rng)
+                if T is None:          # every hypothesis collapsed: the anchor's correction
+                    T = T_group[anchor].copy()
+                T_group[g] = T
+                report["placement"][int(g)] = {**info, "n_anchors": len(src),
+                                               "scale": similarity_parts(T)[0]}
+                placed.add(g)
+                pending.discard(g)
+                progress = True
+            if not progress:   # unconnected groups: the anchor's correction
+                for g in pending:
+                    T_group[g] = T_group[anchor].copy()
+                    report["placement"][int(g)] = {"unconnected": True}
+                break
+    else:
+        for g in range(st["n_groups"]):
+            T_group[g] = T_group[anchor].copy()
+
+    # ---- joint segment refinement
+    T_seg = [T_group[seg_group[j]].copy() for j in range(nseg)]
+    seg_cams = [np.array([centre[i] for i in seg]) for seg in segments]
+    shared = [[] for _ in range(nseg)]          # (image id, other segment)
+    for iid, lst in img_segs.items():
+        for j, _ in lst:
+            for k, _ in lst:
+                if j != k:
+                    shared[j].append((iid, k))
+    brk = [[] for _ in range(nseg)]             # (my image, other image, its segments)
+    for a, b in st["breaks"]:
+        for me, other in ((a, b), (b, a)):
+            for j, _ in img_segs[me]:
+                brk[j].append((me, other))
+    n_iter, moved = 0, math.inf
+    for n_iter in range(1, int(conf["iterations"]) + 1):
+        Y = [apply_similarity(T_seg[j], Xs[j]) for j in range(nseg)]
+        sizes = [len(y) for y in Y]
+        cp_all = wall.closest(np.concatenate(Y)) if sum(sizes) else np.zeros((0, 3))
+        cps = np.split(cp_all, np.cumsum(sizes)[:-1])
+        new = []
+        for j in range(nseg):
+            src, dst, ww = [], [], []
+            wsum = 0.0
+            if sizes[j] >= conf["min_points"]:
+                d = np.linalg.norm(Y[j] - cps[j], axis=1)
+                w = 1.0 / (1.0 + (d / conf["robust_mm"]) ** 2)
+                w[d > conf["max_distance_mm"]] = 0.0
+                src.append(Xs[j]); dst.append(cps[j]); ww.append(w)
+                wsum = float(w.sum())
+            base = max(wsum, 10.0)
+            if shared[j]:
+                cs = np.array([centre[i] for i, _ in shared[j]])
+                ct = np.array([apply_similarity(T_seg[k], centre[i][None])[0] for i, k in shared[j]])
+                src.append(cs); dst.append(ct)
+                ww.append(np.full(len(cs), conf["continuity_weight"] * base / len(cs)))
+            if brk[j] and conf["jump_weight"] > 0:
+                cs, ct = [], []
+                for me, other in brk[j]:
+                    tgt = _blend_point(T_seg, img_segs[other], centre[other])
+                    cs.append(centre[me]); ct.append(tgt)
+                src.append(np.array(cs)); dst.append(np.array(ct))
+                ww.append(np.full(len(cs), conf["jump_weight"] * base / len(cs)))
+            P = Xs[j] if len(Xs[j]) >= 3 else seg_cams[j]
+            src.append(P); dst.append(apply_similarity(T_seg[j], P))
+            ww.append(np.full(len(P), conf["prior_weight"] * base / len(P)))
+            try:
+                T_new = weighted_umeyama(np.concatenate(src), np.concatenate(dst),
+                                         np.concatenate(ww))
+                s = similarity_parts(T_new)[0]
+                if not 0.5 * s_ref < s < 2.0 * s_ref:
+                    T_new = T_seg[j]
+            except ValueError:
+                T_new = T_seg[j]
+            new.append(T_new)
+        moved = max(float(np.max(np.linalg.norm(apply_similarity(new[j], seg_cams[j])
+                                                - apply_similarity(T_seg[j], seg_cams[j]), axis=1)))
+                    for j in range(nseg))
+        T_seg = new
+        if moved < conf["tolerance_mm"]:
+            break
+    report["iterations"] = n_iter
+    report["last_move_mm"] = moved
+    report["segment_scales"] = [round(similarity_parts(T)[0], 4) for T in T_seg]
+
+    # ---- apply
+    import pycolmap
+    for iid, lst in img_segs.items():
+        img = rec.images[iid]
+        ws = np.array([w for _, w in lst])
+        ws = ws / ws.sum()
+        parts = [similarity_parts(T_seg[j]) for j, _ in lst]
+        Rb = Rotation.from_matrix(np.array([p[1] for p in parts])).mean(weights=ws).as_matrix()
+        c_new = sum(w * apply_similarity(T_seg[j], centre[iid][None])[0] for (j, _), w in zip(lst, ws))
+        cfw = img.cam_from_world()
+        R_c = np.asarray(cfw.rotation.matrix())
+        R_new = R_c @ Rb.T
+        t_new = -R_new @ c_new
+        img.frame.set_cam_from_world(img.camera_id,
+                                     pycolmap.Rigid3d(pycolmap.Rotation3d(R_new), t_new))
+    for pid, cnt in zip(st["pids"], st["obs"]):
+        g = seg_group[cnt.most_common(1)[0][0]]      # blend within the majority's group only
+        cnt = {j: n for j, n in cnt.items() if seg_group[j] == g}
+        tot = sum(cnt.values())
+        x = xyz[pid][None]
+        rec.points3D[pid].xyz = sum(n * apply_similarity(T_seg[j], x)[0] for j, n in cnt.items()) / tot
+    rec.update_point_3d_errors()
+    bad = [pid for pid in st["pids"] if not rec.points3D[pid].error <= conf["max_error_after_px"]]
+    for pid in bad:        # observations the correction cannot honour (across a break)
+        rec.delete_point3D(pid)
+    report["n_points_deleted"] = len(bad)
+    report["reprojection_px_after_correction"] = float(rec.compute_mean_reprojection_error())
+
+    if conf["refine_points"]:
+        # points-only bundle adjustment: poses and intrinsics constant, so the correction stays
+        # and the blended points move back onto their rays
+        cfg = pycolmap.BundleAdjustmentConfig()
+        for iid, img in rec.images.items():
+            if img.has_pose:
+                cfg.add_image(iid)
+        for fid in rec.frames:
+            cfg.set_constant_rig_from_world_pose(fid)
+        for cid in rec.cameras:
+            cfg.set_constant_cam_intrinsics(cid)
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.print_summary = False
+        pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
+        rec.update_point_3d_errors()
+        # a point whose rays are nearly parallel can run off along them: drop those, as
+        # COLMAP's mapper does (filter_min_tri_angle)
+        centres = {iid: np.asarray(img.projection_center()) for iid, img in rec.images.items()
+                   if img.has_pose}
+        min_cos = math.cos(math.radians(conf["min_tri_angle_deg"]))
+        bad = []
+        for pid in list(rec.point3D_ids()):
+            p = rec.points3D[pid]
+            rays = np.array([p.xyz - centres[el.image_id] for el in p.track.elements])
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True) + 1e-12
+            if not (p.error <= conf["max_error_after_px"] and np.isfinite(p.xyz).all()
+                    and float((rays @ rays.T).min()) <= min_cos):
+                bad.append(pid)
+        for pid in bad:
+            rec.delete_point3D(pid)
+        report["n_points_deleted_after_points"] = len(bad)
+        report["reprojection_px_after_points"] = float(rec.compute_mean_reprojection_error())
+
+    if conf["bundle_adjust"]:
+        opts = pycolmap.BundleAdjustmentOptions()
+        opts.refine_focal_length = False
+        opts.refine_principal_point = False
+        opts.refine_extra_params = False
+        opts.print_summary = False
+        opts.ceres.solver_options.max_num_iterations = int(conf["ba_iterations"])
+        opts.ceres.solver_options.num_threads = int(conf["num_threads"])
+        pycolmap.bundle_adjustment(rec, opts)
+        rec.update_point_3d_errors()
+        report["reprojection_px_after_ba"] = float(rec.compute_mean_reprojection_error())
+
+    after_pts = np.array([rec.points3D[p].xyz for p in good
+                          if p in xyz and rec.exists_point3D(p)]).reshape(-1, 3)
+    report["after"] = _quality(wall, after_pts, conf)
+    report["runtime_s"] = time.perf_counter() - t0
+    logger.info("piecewise refinement: %d runs, %d breaks, %d groups, %d segments, %d iterations; "
+                "fitness %.3f -> %.3f, outside %.3f -> %.3f, %.1f s", report["n_runs"],
+                report["n_breaks"], report["n_groups"], nseg, n_iter, before["fitness"],
+                report["after"]["fitness"], before["outside_fraction"],
+                report["after"]["outside_fraction"], report["runtime_s"])
+    return rec, report
+
+
+def _run_index(st: dict, iid: int) -> int:
+    for k, run in enumerate(st["runs"]):
+        if iid in run:
+            return k
+    raise KeyError(iid)
+
+
+def _blend_point(T_seg: list[np.ndarray], segs: list[tuple[int, float]], x: np.ndarray) -> np.ndarray:
+    ws = np.array([w for _, w in segs])
+    ws = ws / ws.sum()
+    return sum(w * apply_similarity(T_seg[j], x[None])[0] for (j, _), w in zip(segs, ws))

@@ -1,0 +1,132 @@
+"""Piecewise CT-guided correction (calyxcheck.refine) on a synthetic drifted model."""
+
+import cv2  # noqa: F401  (before pycolmap)
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from calyxcheck.refine import refine_piecewise, weighted_umeyama
+from calyxcheck.registration import apply_similarity
+
+R_MAJOR, R_MINOR = 30.0, 5.0
+F, W = 200.0, 400
+
+
+def _drift(theta):
+    """Scale about the torus centre, varying smoothly along the trajectory (±8 %). Its rate
+    must stay low: the points take their observers' drift, the cameras their own, so a fast drift
+    is not a similarity per segment and leaves ~1 mm that no piecewise similarity can remove.."""
+    return 1.0 + 0.08 * np.sin(theta + 0.5)
+
+
+def _radius(theta):
+    """The tube's radius varies along it (a uniform torus would let pieces slide freely)."""
+    return R_MINOR * (1.0 + 0.25 * np.sin(9.0 * theta))
+
+
+def _drifted_model(rng, n_cams=120, n_pts=4000):
+    """A tube-following camera path in a bumpy torus 'lumen', with a smooth scale drift applied to
+    cameras and points (each point by its observers' mean position on the path)."""
+    theta_c = np.linspace(0.0, 1.5 * np.pi, n_cams)
+    centres = np.stack([R_MAJOR * np.cos(theta_c), R_MAJOR * np.sin(theta_c), 0.3 * np.sin(5 * theta_c)], 1)
+    theta_p = rng.uniform(0.0, 1.5 * np.pi + 0.3, n_pts)
+    phi = rng.uniform(0, 2 * np.pi, n_pts)
+    r = _radius(theta_p)
+    pts = np.stack([(R_MAJOR + r * np.cos(phi)) * np.cos(theta_p),
+                    (R_MAJOR + r * np.cos(phi)) * np.sin(theta_p), r * np.sin(phi)], 1)
+    rots = []
+    for th in theta_c:
+        z = np.array([-np.sin(th), np.cos(th), 0.0])          # forward: the path's tangent
+        x = np.array([np.cos(th), np.sin(th), 0.0])
+        rots.append(np.stack([x, np.cross(z, x), z]))          # rows: camera axes in world
+    # observers: cameras up to 0.25 rad behind the point, seeing it in front within the image
+    obs = []
+    for i in range(n_pts):
+        cams = np.where((theta_c < theta_p[i] - 0.03) & (theta_c > theta_p[i] - 0.25))[0]
+        ok = []
+        for k in cams:
+            pc = rots[k] @ (pts[i] - centres[k])
+            if pc[2] > 0.5 and np.all(np.abs(F * pc[:2] / pc[2]) < W / 2 - 1):
+                ok.append(k)
+        obs.append(ok)
+    theta_pt = np.array([theta_c[o].mean() if o else 0.0 for o in obs])
+    c_d = centres * _drift(theta_c)[:, None]
+    p_d = pts * _drift(theta_pt)[:, None]
+
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="PINHOLE", width=W, height=W, params=[F, F, W / 2, W / 2], camera_id=1)
+    rec.add_camera_with_trivial_rig(cam)
+    per_img = [[] for _ in range(n_cams)]
+    for i, o in enumerate(obs):
+        for k in o:
+            per_img[k].append(i)
+    kp_index = {}
+    for k in range(n_cams):
+        uv = []
+        for n, i in enumerate(per_img[k]):
+            pc = rots[k] @ (p_d[i] - c_d[k])                    # consistent with the drifted model
+            uv.append(F * pc[:2] / pc[2] + W / 2)
+            kp_index[(k, i)] = n
+        img = pycolmap.Image(name=f"v1_{k:05d}.png", keypoints=np.array(uv).reshape(-1, 2),
+                             camera_id=1, image_id=k + 1)
+        rec.add_image_with_trivial_frame(
+            img, pycolmap.Rigid3d(pycolmap.Rotation3d(rots[k]), -rots[k] @ c_d[k]))
+    for i, o in enumerate(obs):
+        if len(o) < 2:
+            continue
+        track = pycolmap.Track()
+        for k in o:
+            track.add_element(k + 1, kp_index[(k, i)])
+        pid = rec.add_point3D(p_d[i], track)
+        for k in o:
+            rec.image(k + 1).set_point3D_for_point2D(kp_index[(k, i)], pid)
+    rec.update_point_3d_errors()
+    rows = [{"video_id": "v1", "frame": k, "name": f"v1_{k:05d}.png"} for k in range(n_cams)]
+    return rec, rows, centres
+
+
+def _torus():
+    m = trimesh.creation.torus(major_radius=R_MAJOR, minor_radius=R_MINOR,
+                               major_sections=128, minor_sections=32)
+    v = np.asarray(m.vertices, float)
+    th = np.arctan2(v[:, 1], v[:, 0])
+    axis = np.stack([R_MAJOR * np.cos(th), R_MAJOR * np.sin(th), np.zeros_like(th)], 1)
+    v = axis + (v - axis) * (_radius(th) / R_MINOR)[:, None]
+    return v, np.asarray(m.faces, np.int64)
+
+
+def _errors(rec, rows, gt):
+    name = {r["name"]: r["frame"] for r in rows}
+    return np.array([np.linalg.norm(img.projection_center() - gt[name[img.name]])
+                     for img in rec.images.values()])
+
+
+def test_weighted_umeyama_recovers_similarity():
+    rng = np.random.default_rng(1)
+    src = rng.normal(size=(50, 3))
+    T = np.eye(4)
+    T[:3, :3] = 1.7 * Rotation.random(random_state=2).as_matrix()
+    T[:3, 3] = [3.0, -2.0, 1.0]
+    dst = apply_similarity(T, src)
+    dst[:5] += 100.0                             # outliers, given zero weight
+    w = np.ones(50)
+    w[:5] = 0.0
+    assert np.allclose(weighted_umeyama(src, dst, w), T, atol=1e-8)
+
+
+def test_refine_removes_smooth_scale_drift():
+    rng = np.random.default_rng(0)
+    rec, rows, gt = _drifted_model(rng)
+    verts, faces = _torus()
+    before = _errors(rec, rows, gt)
+    assert before.mean() > 1.0                   # the drift is real: ~1.7 mm mean, 2.4 mm max
+    rec, report = refine_piecewise(rec, verts, faces, rows,
+                                   {"reregister_anchor": False, "segment_keyframes": 20,
+                                    "segment_overlap": 6})
+    after = _errors(rec, rows, gt)
+    assert report["n_breaks"] == 0 and report["n_segments"] >= 6
+    assert after.mean() < 0.4 and after.mean() < before.mean() / 3.0, (before.mean(), after.mean())
+    assert report["after"]["median_distance_mm"] < report["before"]["median_distance_mm"]
