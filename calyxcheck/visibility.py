@@ -553,6 +553,9 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
     mask = _check_mask(camera, mask)
     frame, t_s, R, t, interp = localized_poses(poses)
     n = len(frame)
+    if n == 0:
+        logger.warning("none of the %d frames was localized: nothing is seen, and every calyx "
+                       "will count as missed", poses.num_rows)
     is_calyx = np.zeros(int(max(index.vertex_labels.max(), index.calyx_ids.max(initial=0))) + 1,
                         bool)
     is_calyx[index.calyx_ids] = True

@@ -218,3 +218,28 @@ def test_bad_inputs_name_the_file(world, tmp_path):
         main(tmp_path / "missing.parquet", tmp_path / "poses.parquet",
              tmp_path / "cal.parquet", "v", tmp_path / "out.parquet")
     assert not (tmp_path / "out.parquet").exists()
+
+
+def test_a_video_with_no_localized_frame_misses_every_calyx(world, tmp_path, caplog):
+    """Valid, empty outputs and a warning, not a crash."""
+    poses = pq.read_table(world["poses_path"])
+    n = poses.num_rows
+    nan = pa.array([float("nan")] * n)
+    failed = poses.set_column(poses.schema.get_field_index("localized"), "localized",
+                              pa.array([False] * n))
+    failed = failed.set_column(failed.schema.get_field_index("reason"), "reason",
+                               pa.array(["no_retrieval_match"] * n))
+    failed = failed.set_column(failed.schema.get_field_index("interpolated"), "interpolated",
+                               pa.array([False] * n))
+    for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz"):
+        failed = failed.set_column(failed.schema.get_field_index(c), c, nan)
+    pq.write_table(failed, tmp_path / "poses.parquet")
+    with caplog.at_level("WARNING"):
+        m = world["mesh"]
+        vis = visibility_main(tmp_path / "poses.parquet", m["ply"], m["labels"], m["calyces"],
+                              world["intrinsics"], world["mask_png"], tmp_path / "vis.parquet")
+    assert vis.num_rows == 0 and "every calyx" in caplog.text
+    out = main(tmp_path / "vis.parquet", tmp_path / "poses.parquet", m["calyces"], "v",
+               tmp_path / "visit.parquet")
+    assert out.num_rows == pq.read_table(m["calyces"]).num_rows
+    assert not any(out["visited"].to_pylist()) and set(out["score"].to_pylist()) == {0.0}
