@@ -458,22 +458,16 @@ class _Localizer:
         self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s"), 0.0)
         self.n_candidates = self.n_survivors = 0
 
-    def extract(self, grey: np.ndarray):
-        """Step 1 alone (thread-safe; OpenCV releases the GIL): features and the descriptors
-        after the same uint8 round trip as the reference's, so both sides match alike."""
+    def __call__(self, grey: np.ndarray, prior_centre: np.ndarray | None) -> _FrameResult:
+        conf, index = self.conf, self.index
         t0 = time.perf_counter()
         if grey.ndim == 3:
             grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
         q = self.extractor(grey, self.mask)
+        # the same uint8 round trip as the reference's descriptors, so both sides match alike
         qdesc = descriptors_from_uint8(descriptors_to_uint8(q.descriptors))
-        self.timings["features_s"] += time.perf_counter() - t0
-        return q, qdesc
-
-    def __call__(self, grey: np.ndarray | None, prior_centre: np.ndarray | None,
-                 features=None) -> _FrameResult:
-        conf, index = self.conf, self.index
-        q, qdesc = features if features is not None else self.extract(grey)
         t1 = time.perf_counter()
+        self.timings["features_s"] += t1 - t0
         if len(q) < conf["min_features"]:
             return _FrameResult("too_few_features")
 
@@ -563,8 +557,7 @@ def _dedupe(q_idx: np.ndarray, p_ids: np.ndarray, weight: np.ndarray) -> tuple[n
 # ---------------------------------------------------------------------- the video
 def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.ndarray | None]],
                    camera: Camera, mask: np.ndarray | None, conf: dict | None = None,
-                   inside: InsideFn | None = None, n_frames: int | None = None,
-                   prefetch: int = 0) -> pa.Table:
+                   inside: InsideFn | None = None, n_frames: int | None = None) -> pa.Table:
     """Localize every frame of one query video against a reference.
 
     Parameters
@@ -587,9 +580,6 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
         :meth:`calyxcheck.visibility.MeshIndex.inside`); None: no outside-mesh filter.
     n_frames : int, optional
         Number of frames, for progress logging (taken from ``len(frames)`` when it has one).
-    prefetch : int
-        Threads that extract the next frames' features while the current one is matched
-        (0: none; the results do not depend on it).
 
     Returns
     -------
@@ -611,11 +601,11 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     t_start = time.perf_counter()
     every = max(1, (n_frames or 1000) // 10)
     k = 0
-    for k, (frame, t_s, grey, feats) in enumerate(_prefetch(frames, loc, prefetch), start=1):
+    for k, (frame, t_s, grey) in enumerate(frames, start=1):
         if grey is None:
             res = _FrameResult("blurred")
         else:
-            res = loc(grey, last_c, feats)
+            res = loc(np.asarray(grey), last_c)
         if res.reason is None:
             c = camera_center(res.R, res.t)
             if outside_mesh(c, inside)[0]:
@@ -656,29 +646,6 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
              summary["n_localized"], summary["n_frames"], 100 * summary["localized_fraction"],
              summary["reasons"], summary["timings_s"]["per_frame_ms"])
     return table
-
-
-def _prefetch(frames, loc: _Localizer, workers: int):
-    """(frame, t_s, grey) -> (frame, t_s, grey, (features, descriptors) or None), the features
-    of the next frames computed by ``workers`` threads while the current one is matched."""
-    if workers <= 0:
-        for frame, t_s, grey in frames:
-            yield frame, t_s, grey, None
-        return
-    from collections import deque
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        queue: deque = deque()
-        for frame, t_s, grey in frames:
-            grey = None if grey is None else np.asarray(grey)
-            queue.append((frame, t_s, grey, None if grey is None else pool.submit(loc.extract, grey)))
-            if len(queue) > 2 * workers:
-                f, t, g, fut = queue.popleft()
-                yield f, t, g, None if fut is None else fut.result()
-        while queue:
-            f, t, g, fut = queue.popleft()
-            yield f, t, g, None if fut is None else fut.result()
 
 
 # ---------------------------------------------------------------------- gap bridging
@@ -846,14 +813,13 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
     out : the poses parquet to write (atomically).
     conf : overrides of :data:`DEFAULT_CONF`.
     mesh : the CT mesh PLY, or an ``inside`` callable, for the outside-mesh filter; None: none.
-    threads : cores of the job: ``threads - 1`` extract the next frames' features while one
-        matches (OpenCV itself runs single-threaded).
+    threads : OpenCV threads.
 
     Returns the summary stored in the parquet's metadata (``localization`` key).
     """
     from .reconstruction import ReconstructionError, feature_mask
 
-    cv2.setNumThreads(1)  # the second core goes to the feature prefetch thread, not OpenCV's pool
+    cv2.setNumThreads(int(threads))
     conf = make_conf(conf)
     t0 = time.perf_counter()
     frames_dir = Path(frames_dir)
@@ -888,8 +854,7 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
 
     log.info("%s: %d frames, %d below the sharpness cut %.1f", frames_dir, len(frames),
              int((sharp < cut).sum()), cut)
-    poses = localize_video(index, source(), camera, mask, conf, inside=inside, n_frames=len(frames),
-                           prefetch=max(0, int(threads) - 1))
+    poses = localize_video(index, source(), camera, mask, conf, inside=inside, n_frames=len(frames))
     if conf["max_gap_s"] > 0:
         poses = bridge_gaps(poses, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
                             inside=inside)

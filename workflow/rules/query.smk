@@ -24,7 +24,7 @@ rule localize:
         f"{RESULTS}/benchmarks/localize/{{video}}.tsv"
     params:
         conf=config["localize"],
-    threads: 2  # one matches while the other extracts the next frames' features
+    threads: 1
     resources:
         mem_mb=3000,
         runtime=60,
