@@ -6,8 +6,9 @@ target once (frames, calibration, mesh, reference SfM + CT registration + accura
 each query video localization, visibility, visitation, QA pictures and evaluation); the tests
 read what it wrote. It is the slowest test module (several minutes on two cores).
 
-The reference runs with every third frame (``frames.stride: 3``) to keep CI short; nothing else
-is changed from the defaults.
+Everything runs with the defaults. (With every third frame instead of every second, the
+reference model of this cohort shrank one calyx branch five-fold at its junction, which no
+registration can repair: the frame stride is not a knob to save CI time.)
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-import yaml
 
 from calyxcheck.synth.cohort import synthesize
 
@@ -32,11 +32,9 @@ SEED = 3
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("tiny")
     synthesize(root / "data", preset="tiny", seed=SEED, results=root / "results", workers=2)
-    overlay = root / "ci.yaml"
-    overlay.write_text(yaml.safe_dump({"frames": {"stride": 3}}))
     proc = subprocess.run(
         [str(SNAKEMAKE), "--snakefile", str(REPO / "Snakefile"), "-d", str(root / "work"),
-         "--cores", "2", "--configfile", str(root / "data" / "config.yaml"), str(overlay)],
+         "--cores", "2", "--configfile", str(root / "data" / "config.yaml")],
         capture_output=True, text=True, timeout=3000, check=False)
     logs = "\n".join(f"--- {p}\n{p.read_text()[-3000:]}" for p in sorted((root / "results" / "logs").rglob("*.log"))
                      if "Error" in p.read_text())

@@ -4,6 +4,7 @@ import os
 from pathlib import Path
 
 from snakemake.exceptions import WorkflowError
+from snakemake.logging import logger
 from snakemake.utils import validate
 
 from calyxcheck.io import SheetError
@@ -115,9 +116,28 @@ def manual_registration(wildcards):
     return config["register"]["manual"].get(wildcards.phantom)
 
 
+def em_track_of(video):
+    """The video's EM track, or None when the sheet names none or the file does not exist (EM
+    is evaluation data only: a missing file skips that evaluation with a warning instead of
+    stopping the cohort's DAG)."""
+    path = VIDEOS[video].get("em_path")
+    if not path:
+        return None
+    if not Path(path).is_file():
+        if path not in _WARNED_EM:
+            _WARNED_EM.add(path)
+            logger.warning(f"{SAMPLES_TSV}: the EM track of {video}, {path}, does not exist; its "
+                           f"EM pose error is not computed")
+        return None
+    return path
+
+
+_WARNED_EM = set()
+
+
 def reference_em_track_map(wildcards):
     """video_id -> EM track of the phantom's EM-tracked reference videos."""
-    return {v: VIDEOS[v]["em_path"] for v in reference_videos(wildcards) if VIDEOS[v].get("em_path")}
+    return {v: em_track_of(v) for v in reference_videos(wildcards) if em_track_of(v)}
 
 
 def reference_em_tracks(wildcards):
@@ -180,7 +200,7 @@ def video_intrinsics(wildcards):
 
 def video_em_track(wildcards):
     """The video's EM track, or none."""
-    return VIDEOS[wildcards.video].get("em_path") or []
+    return em_track_of(wildcards.video) or []
 
 
 def video_gt_poses(wildcards):
