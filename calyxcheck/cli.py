@@ -55,11 +55,9 @@ def _mesh(args: argparse.Namespace) -> int:
 
 
 def _localize(args: argparse.Namespace) -> int:
-    from .localization import main
+    from .localization import run
 
-    s = main(args.frames, args.reference, args.intrinsics, args.out, mesh=args.mesh, threads=args.threads)
-    print(f"localized {100 * s['localized_fraction']:.1f} % of {s['n_frames']} frames -> {args.out}")
-    return 0
+    return run(args)
 
 
 def _visibility(args: argparse.Namespace) -> int:
@@ -103,13 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
     mesh_arguments(m)
     m.set_defaults(func=_mesh)
 
+    from .localization import add_arguments as localize_arguments
+
     lo = sub.add_parser("localize", help="query video frames -> poses against a reference (stage 2a)")
-    lo.add_argument("frames", help="frames folder of the query video (frames.parquet, mask.png, images/)")
-    lo.add_argument("reference", help="reference/{phantom}/ folder (sfm_ct/, database.db, keyframes.parquet)")
-    lo.add_argument("intrinsics", help="intrinsics JSON of the scope")
-    lo.add_argument("--out", required=True, help="poses parquet to write")
-    lo.add_argument("--mesh", default=None, help="CT mesh PLY for the outside-the-lumen filter")
-    lo.add_argument("--threads", type=int, default=1)
+    localize_arguments(lo)
     lo.set_defaults(func=_localize)
 
     from .visibility import add_arguments as visibility_arguments

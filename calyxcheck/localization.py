@@ -74,13 +74,14 @@ __all__ = [
     "REASONS",
     "LocalizationError",
     "ReferenceIndex",
+    "add_arguments",
     "bridge_gaps",
-    "cli",
     "filter_poses",
     "localize_video",
     "main",
     "mesh_inside",
     "outside_mesh",
+    "run",
     "speed_limit_mm",
     "summarize",
     "too_fast",
@@ -871,25 +872,20 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
     return summary
 
 
-def cli(argv: list[str] | None = None) -> int:
-    """``python -m calyxcheck.localization FRAMES_DIR REFERENCE_DIR INTRINSICS OUT [--mesh PLY]``."""
-    import argparse
-
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("frames", help="frames-stage folder of the query video (frames.parquet, mask.png)")
+def add_arguments(ap) -> None:
+    """Arguments of ``calyxcheck localize``."""
+    ap.add_argument("frames", help="frames folder of the query video (frames.parquet, mask.png, images/)")
     ap.add_argument("reference", help="reference/{phantom}/ folder (sfm_ct/, database.db, keyframes.parquet)")
     ap.add_argument("intrinsics", help="intrinsics JSON of the scope")
-    ap.add_argument("out", help="poses parquet to write")
-    ap.add_argument("--mesh", default=None, help="CT mesh PLY for the outside-mesh filter")
+    ap.add_argument("--out", required=True, help="poses parquet to write")
+    ap.add_argument("--mesh", default=None, help="CT mesh PLY for the outside-the-lumen filter")
     ap.add_argument("--conf", default=None, help="JSON object of localize settings")
     ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    summary = main(args.frames, args.reference, args.intrinsics, args.out,
-                   json.loads(args.conf) if args.conf else None, mesh=args.mesh, threads=args.threads)
-    print(f"{summary['n_localized']}/{summary['n_frames']} frames localized -> {args.out}")
+
+
+def run(args) -> int:
+    """``calyxcheck localize`` from parsed :func:`add_arguments` arguments."""
+    s = main(args.frames, args.reference, args.intrinsics, args.out,
+             json.loads(args.conf) if args.conf else None, mesh=args.mesh, threads=args.threads)
+    print(f"localized {100 * s['localized_fraction']:.1f} % of {s['n_frames']} frames -> {args.out}")
     return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(cli())
