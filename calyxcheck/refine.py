@@ -85,9 +85,11 @@ DEFAULT_CONF = {
     "outside_weight_mm": 10.0,      # score penalty per unit outside fraction (placement)
     "anchor_weight_mm": 0.2,        # score penalty per mm of mean break residual (placement)
     "max_error_after_px": 8.0,      # points reprojecting worse after the correction are deleted
-    "refine_points": True,          # re-solve the 3D points with the corrected poses held fixed
-    "min_tri_angle_deg": 1.5,       # ... then drop points whose rays meet at less than this
-    "bundle_adjust": False,         # full bundle adjustment (intrinsics fixed): it re-drifts
+    # A bundle adjustment afterwards undoes part of the correction: a full one re-drifts (demo
+    # phantom-A camera error 0.195 -> 0.586 mm); a points-only one (poses fixed) slides the
+    # poorly conditioned points along their rays (phantom-B chamfer 0.24 -> 0.50 mm,
+    # Hausdorff99 2.0 -> 4.1 mm, for 2.1 -> 1.7 px reprojection). The blended points stay.
+    "bundle_adjust": False,         # full bundle adjustment (intrinsics fixed)
     "ba_iterations": 50,
     "num_threads": 1,
     "seed": 0,
@@ -538,39 +540,6 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
         rec.delete_point3D(pid)
     report["n_points_deleted"] = len(bad)
     report["reprojection_px_after_correction"] = float(rec.compute_mean_reprojection_error())
-
-    if conf["refine_points"]:
-        # points-only bundle adjustment: poses and intrinsics constant, so the correction stays
-        # and the blended points move back onto their rays
-        cfg = pycolmap.BundleAdjustmentConfig()
-        for iid, img in rec.images.items():
-            if img.has_pose:
-                cfg.add_image(iid)
-        for fid in rec.frames:
-            cfg.set_constant_rig_from_world_pose(fid)
-        for cid in rec.cameras:
-            cfg.set_constant_cam_intrinsics(cid)
-        opts = pycolmap.BundleAdjustmentOptions()
-        opts.print_summary = False
-        pycolmap.create_default_bundle_adjuster(opts, cfg, rec).solve()
-        rec.update_point_3d_errors()
-        # a point whose rays are nearly parallel can run off along them: drop those, as
-        # COLMAP's mapper does (filter_min_tri_angle)
-        centres = {iid: np.asarray(img.projection_center()) for iid, img in rec.images.items()
-                   if img.has_pose}
-        min_cos = math.cos(math.radians(conf["min_tri_angle_deg"]))
-        bad = []
-        for pid in list(rec.point3D_ids()):
-            p = rec.points3D[pid]
-            rays = np.array([p.xyz - centres[el.image_id] for el in p.track.elements])
-            rays /= np.linalg.norm(rays, axis=1, keepdims=True) + 1e-12
-            if not (p.error <= conf["max_error_after_px"] and np.isfinite(p.xyz).all()
-                    and float((rays @ rays.T).min()) <= min_cos):
-                bad.append(pid)
-        for pid in bad:
-            rec.delete_point3D(pid)
-        report["n_points_deleted_after_points"] = len(bad)
-        report["reprojection_px_after_points"] = float(rec.compute_mean_reprojection_error())
 
     if conf["bundle_adjust"]:
         opts = pycolmap.BundleAdjustmentOptions()
