@@ -179,9 +179,21 @@ def ct_mesh(phantom):
 
 def query_videos():
     """video_ids of the query videos (trainee and expert explorations), in sheet order, whose
-    phantom has reference videos to localize them against."""
-    return [v for v, row in VIDEOS.items()
-            if row["role"] == "query" and references_of(row["phantom_id"])]
+    phantom has reference videos to localize them against (the others get one warning)."""
+    out = []
+    for v, row in VIDEOS.items():
+        if row["role"] != "query":
+            continue
+        if references_of(row["phantom_id"]):
+            out.append(v)
+        elif v not in _WARNED_NO_REFERENCE:
+            _WARNED_NO_REFERENCE.add(v)
+            logger.warning(f"{SAMPLES_TSV}: phantom {row['phantom_id']} has no reference video, "
+                           f"so {v} cannot be localized and is left out")
+    return out
+
+
+_WARNED_NO_REFERENCE = set()
 
 
 def phantom_of(wildcards):
