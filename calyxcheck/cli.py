@@ -48,30 +48,6 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _mesh(args: argparse.Namespace) -> int:
-    from .segmentation import run
-
-    return run(args)
-
-
-def _localize(args: argparse.Namespace) -> int:
-    from .localization import run
-
-    return run(args)
-
-
-def _visibility(args: argparse.Namespace) -> int:
-    from .visibility import run
-
-    return run(args)
-
-
-def _visitation(args: argparse.Namespace) -> int:
-    from .visitation import run
-
-    return run(args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="calyxcheck", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -95,27 +71,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--format", choices=["jpg", "png"], default="jpg")
     f.set_defaults(func=_frames)
 
-    from .segmentation import add_arguments as mesh_arguments
+    # stages whose module defines its own add_arguments(parser) and run(args)
+    from . import localization, segmentation, visibility, visitation
 
-    m = sub.add_parser("mesh", help="CT label volume -> labelled triangle mesh (mm)")
-    mesh_arguments(m)
-    m.set_defaults(func=_mesh)
-
-    from .localization import add_arguments as localize_arguments
-
-    lo = sub.add_parser("localize", help="query video frames -> poses against a reference (stage 2a)")
-    localize_arguments(lo)
-    lo.set_defaults(func=_localize)
-
-    from .visibility import add_arguments as visibility_arguments
-    from .visitation import add_arguments as visitation_arguments
-
-    vi = sub.add_parser("visibility", help="poses -> CT mesh vertices seen per frame (Embree)")
-    visibility_arguments(vi)
-    vi.set_defaults(func=_visibility)
-    vs = sub.add_parser("visitation", help="seen vertices -> score, dwell and visited per calyx")
-    visitation_arguments(vs)
-    vs.set_defaults(func=_visitation)
+    for name, module, help_text in (
+            ("mesh", segmentation, "CT label volume -> labelled triangle mesh (mm)"),
+            ("localize", localization, "query video frames -> poses against a reference (stage 2a)"),
+            ("visibility", visibility, "poses -> CT mesh vertices seen per frame (Embree)"),
+            ("visitation", visitation, "seen vertices -> score, dwell and visited per calyx")):
+        stage = sub.add_parser(name, help=help_text)
+        module.add_arguments(stage)
+        stage.set_defaults(func=module.run)
 
     c = sub.add_parser("calibrate", help="ChArUco images -> intrinsics.json")
     c.add_argument("images", help="folder of calibration images")
