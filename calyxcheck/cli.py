@@ -72,13 +72,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=_frames)
 
     # stages whose module defines its own add_arguments(parser) and run(args)
-    from . import localization, segmentation, visibility, visitation
+    from . import cohort, localization, segmentation, visibility, visitation
 
     for name, module, help_text in (
             ("mesh", segmentation, "CT label volume -> labelled triangle mesh (mm)"),
             ("localize", localization, "query video frames -> poses against a reference (stage 2a)"),
             ("visibility", visibility, "poses -> CT mesh vertices seen per frame (Embree)"),
-            ("visitation", visitation, "seen vertices -> score, dwell and visited per calyx")):
+            ("visitation", visitation, "seen vertices -> score, dwell and visited per calyx"),
+            ("cohort", cohort, "per-video results -> cohort DuckDB; print its views")):
         stage = sub.add_parser(name, help=help_text)
         module.add_arguments(stage)
         stage.set_defaults(func=module.run)

@@ -58,16 +58,29 @@ def _centres(poses) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return frame, loc, interp, centres
 
 
-def evaluate_ground_truth(poses, gt_path: str | os.PathLike, gross_mm: float = GROSS_MM) -> dict:
-    """Camera-centre error of the localized frames against synthetic ground truth (CT, mm)."""
+def _with_truth(poses, gt_path):
     frame, loc, interp, est = _centres(poses)
     gt_frame, gt_c = read_pose_table(gt_path)
     lookup = dict(zip(gt_frame.tolist(), range(len(gt_frame))))
-    have = np.array([f in lookup for f in frame.tolist()])
+    have = np.array([f in lookup for f in frame.tolist()], bool)
     if not have.all():
         raise ValueError(f"{gt_path}: no ground-truth pose for {int((~have).sum())} frames of the "
                          f"poses table (e.g. frame {int(frame[~have][0])})")
-    gt = gt_c[[lookup[f] for f in frame.tolist()]]
+    gt = gt_c[[lookup[f] for f in frame.tolist()]] if len(frame) else np.zeros((0, 3))
+    return frame, loc, interp, est, gt
+
+
+def ground_truth_errors(poses, gt_path: str | os.PathLike) -> np.ndarray:
+    """Camera-centre errors (mm) of the localized, not interpolated frames against synthetic
+    ground truth, in frame order: (n_localized,) float."""
+    _, loc, interp, est, gt = _with_truth(poses, gt_path)
+    real = loc & ~interp
+    return np.linalg.norm(est[real] - gt[real], axis=1)
+
+
+def evaluate_ground_truth(poses, gt_path: str | os.PathLike, gross_mm: float = GROSS_MM) -> dict:
+    """Camera-centre error of the localized frames against synthetic ground truth (CT, mm)."""
+    frame, loc, interp, est, gt = _with_truth(poses, gt_path)
     reasons = poses["reason"].to_pylist()
     sharp = np.array([r != "blurred" for r in reasons]) | loc
     out: dict = {"n_frames": len(frame),
