@@ -136,6 +136,37 @@ def make_conf(conf: dict | None) -> dict:
 
 
 # ---------------------------------------------------------------------- the reference
+def _open_database_readonly(database: Path):
+    """A COLMAP database opened read-only with sqlite3 (the file is never written).
+
+    Returns ``(ids, read_keypoints, read_descriptors, close)``: image name -> image_id, and
+    functions image_id -> (n, cols) float32 keypoints (COLMAP pixels) and (n, d) uint8
+    descriptors.
+    """
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"{Path(database).resolve().as_uri()}?mode=ro", uri=True)
+        ids = {name: int(iid) for iid, name in con.execute("SELECT image_id, name FROM images")}
+    except sqlite3.Error as e:
+        raise LocalizationError(f"{database}: not a readable COLMAP database: {e}") from None
+
+    def _blob(table: str, iid: int, dtype) -> np.ndarray:
+        row = con.execute(f"SELECT rows, cols, data FROM {table} WHERE image_id = ?",
+                          (iid,)).fetchone()
+        if row is None or row[0] == 0:
+            return np.zeros((0, row[1] if row else 0), dtype)
+        rows, cols, data = row
+        arr = np.frombuffer(data, dtype)
+        if arr.size != rows * cols:
+            raise LocalizationError(f"{database}: {table} of image {iid} hold {len(data)} bytes, "
+                                    f"not {rows} x {cols} {np.dtype(dtype).name}")
+        return arr.reshape(rows, cols)
+
+    return (ids, lambda iid: _blob("keypoints", iid, np.float32),
+            lambda iid: _blob("descriptors", iid, np.uint8), con.close)
+
+
 @dataclass(eq=False)
 class ReferenceIndex:
     """What localization needs of a registered reference model, loaded once per phantom.
@@ -280,17 +311,18 @@ class ReferenceIndex:
         pids = np.array(sorted(rec.point3D_ids()), np.int64)
         xyz = np.array([rec.points3D[int(p)].xyz for p in pids], np.float64).reshape(-1, 3)
 
-        db = pycolmap.Database.open(database)
+        # read-only, straight from SQLite: pycolmap's Database.open writes to the file, and a
+        # new mtime on database.db would make Snakemake rerun every other localization
+        db_ids, read_keypoints, read_descriptors, close = _open_database_readonly(database)
         try:
-            db_ids = {img.name: img.image_id for img in db.read_all_images()}
             keypoints, descriptors, point3D_ids = [], [], []
             for img in images:
                 if img.name not in db_ids:
                     raise LocalizationError(f"{database}: image {img.name!r} of {model_dir} is not in "
                                             "the database")
                 iid = db_ids[img.name]
-                kp = np.asarray(db.read_keypoints(iid), np.float32)
-                desc = np.asarray(db.read_descriptors(iid).data, np.uint8)
+                kp = read_keypoints(iid)
+                desc = read_descriptors(iid)
                 n2d = img.num_points2D()
                 if len(kp) != n2d or len(desc) != n2d:
                     raise LocalizationError(
@@ -306,7 +338,7 @@ class ReferenceIndex:
                 descriptors.append(desc)
                 point3D_ids.append(ids)
         finally:
-            db.close()
+            close()
 
         R = np.stack([img.cam_from_world().rotation.matrix() for img in images])
         t = np.stack([np.asarray(img.cam_from_world().translation, np.float64) for img in images])
