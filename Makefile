@@ -12,7 +12,7 @@ DEMO_DIR ?= data/demo
 DEMO_OUT ?= results/demo
 SEED     ?= 7
 
-.PHONY: demo test setup system-deps lint clean-demo
+.PHONY: demo test setup system-deps browser lint clean-demo
 
 setup: $(STAMP)
 
@@ -40,13 +40,37 @@ $(STAMP): pyproject.toml | system-deps
 $(DEMO_DIR)/config.yaml: | $(STAMP)
 	$(BIN)/calyxcheck synth --preset demo --seed $(SEED) --out $(DEMO_DIR) --results $(abspath $(DEMO_OUT))
 
+# Headless Chromium renders the cohort HTML page in the tests (Debian package chromium).
+browser:
+	@if ! command -v chromium >/dev/null && ! command -v chromium-browser >/dev/null \
+	    && [ -z "$$CALYXCHECK_CHROMIUM" ]; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing chromium (the tests render the cohort report page with it)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else \
+	    echo "error: the tests need headless Chromium; install it (sudo apt-get install chromium)" >&2; \
+	    echo "  or point CALYXCHECK_CHROMIUM at a Chromium/Chrome binary" >&2; \
+	    exit 1; \
+	  fi; \
+	fi
+
 demo: $(STAMP) system-deps $(DEMO_DIR)/config.yaml
-	$(BIN)/snakemake --cores $(CORES) --configfile $(DEMO_DIR)/config.yaml
+	@# the profile keeps going past a failed job; the summary is printed either way
+	@rc=0; $(BIN)/snakemake --cores $(CORES) --configfile $(DEMO_DIR)/config.yaml || rc=$$?; \
+	echo; \
+	if [ -f $(DEMO_OUT)/cohort.duckdb ]; then $(BIN)/calyxcheck cohort --db $(DEMO_OUT)/cohort.duckdb --overview; \
+	else echo "no cohort database: see the failed jobs' logs under $(DEMO_OUT)/logs/"; fi; \
+	echo; \
+	[ $$rc = 0 ] || echo "snakemake failed (exit $$rc): the results above may be from an earlier run"; \
+	exit $$rc
 	@echo
 	@echo "demo cohort:   $(DEMO_DIR)   (contact sheet: $(DEMO_DIR)/contact_sheet.png)"
 	@echo "results:       $(DEMO_OUT)"
+	@echo "report:        $(DEMO_OUT)/reports/cohort.html   (per video: $(DEMO_OUT)/reports/*.png)"
+	@echo "database:      $(DEMO_OUT)/cohort.duckdb   (e.g. .venv/bin/calyxcheck cohort --db $(DEMO_OUT)/cohort.duckdb --show commonly-missed)"
+	@test ! -f $(DEMO_OUT)/evaluation/summary.md || echo "evaluation:    $(DEMO_OUT)/evaluation/summary.md"
 
-test: $(STAMP) system-deps
+test: $(STAMP) system-deps browser
 	$(BIN)/pytest -q
 
 lint: $(STAMP)

@@ -15,12 +15,14 @@ include: "workflow/rules/calibration.smk"
 include: "workflow/rules/mesh.smk"
 include: "workflow/rules/reference.smk"
 include: "workflow/rules/query.smk"
+include: "workflow/rules/cohort.smk"
 
 
 localrules:
     all,
     reference,
     query,
+    report,
 
 
 rule all:
@@ -37,3 +39,8 @@ rule reference:
 rule query:
     input:
         query_targets,
+
+
+rule report:
+    input:
+        cohort_targets,

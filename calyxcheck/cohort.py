@@ -67,6 +67,7 @@ __all__ = [
     "build_cohort_db",
     "format_rows",
     "main",
+    "overview",
     "query",
     "run",
 ]
@@ -422,6 +423,38 @@ def format_rows(columns: list[str], rows: list[tuple]) -> str:
     return "\n".join(out)
 
 
+def overview(db_path: str | os.PathLike) -> str:
+    """What a lab reads first: per query video the calyces visited and missed, the videos that
+    could not be followed, and the calyces missed most often."""
+    cols, rows = query(db_path, "exploration_metrics")
+    metrics = [dict(zip(cols, r)) for r in rows]
+    cols, rows = query(db_path, "visitation")
+    missed: dict[str, list[str]] = {}
+    for r in (dict(zip(cols, r)) for r in rows):
+        if not r["visited"]:
+            missed.setdefault(r["video_id"], []).append(r["calyx_name"])
+    cols, rows = query(db_path, "videos")
+    warnings = {r[cols.index("video_id")]: r[cols.index("warning")] for r in rows}
+    out = ["Per query video (calyces visited; missed):"]
+    width = max([len(m["video_id"]) + len(m["operator_id"] or "") for m in metrics] + [0]) + 3
+    for m in metrics:
+        who = f"{m['video_id']} ({m['operator_id']})".ljust(width)
+        if not m["reliable"]:
+            out.append(f"  {who} UNRELIABLE: {warnings.get(m['video_id'])}")
+            continue
+        gone = missed.get(m["video_id"], [])
+        out.append(f"  {who} {m['n_visited']}/{m['n_calyces']} visited"
+                   + (f"; missed: {', '.join(gone)}" if gone else "; none missed"))
+    cols, rows = query(db_path, "commonly_missed")
+    common = [dict(zip(cols, r)) for r in rows if r[cols.index("times_missed")]]
+    out.append("Commonly missed calyces:" if common else "No calyx was missed.")
+    for c in common[:10]:
+        out.append(f"  {c['phantom_id']} {c['calyx_name']}: missed in {c['times_missed']} of "
+                   f"{c['n_videos']} videos ({100 * c['miss_rate']:.0f} %) by "
+                   f"{', '.join(c['trainees_missed'] or [])}")
+    return "\n".join(out)
+
+
 def main(db_path, *, samples, visitation, poses, calyces, annotations=None, conf=None) -> dict:
     """Workflow entry (rule ``cohort``): build the database and log what it holds."""
     counts = build_cohort_db(db_path, samples=samples, visitation=visitation, poses=poses,
@@ -451,6 +484,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--db", type=Path, required=True, help="the cohort database")
     p.add_argument("--show", choices=list(VIEWS), action="append",
                    help="print a table or view (repeatable); e.g. --show commonly-missed")
+    p.add_argument("--overview", action="store_true",
+                   help="print per video the calyces visited and missed, and the commonly "
+                        "missed calyces")
     b = p.add_argument_group("build (instead of reading) the database from a finished run")
     b.add_argument("--build", action="store_true", help="rebuild --db from --results")
     b.add_argument("--results", type=Path, help="the run's results folder")
@@ -475,7 +511,9 @@ def run(args: argparse.Namespace) -> int:
                                  poses=poses, calyces=calyces, annotations=args.annotations,
                                  conf={"min_localized_fraction": args.min_localized_fraction})
         print(f"wrote {args.db}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
-    for name in args.show or ([] if args.build else ["commonly-missed"]):
+    if args.overview:
+        print(overview(args.db))
+    for name in args.show or ([] if args.build or args.overview else ["commonly-missed"]):
         columns, rows = query(args.db, VIEWS[name])
         print(f"\n{name} ({args.db})")
         print(format_rows(columns, rows))

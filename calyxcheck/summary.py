@@ -145,7 +145,7 @@ def markdown(summary: dict, em_by_phantom: dict[str, dict] | None = None) -> str
     lines += ["", "## Calyx classification", "", "| | correct | accuracy | 95 % CI |",
               "|---|---|---|---|",
               f"| paper | {PAPER_CLASSIFICATION[0]}/{PAPER_CLASSIFICATION[1]} | "
-              f"{100 * PAPER_CLASSIFICATION[0] / PAPER_CLASSIFICATION[1]:.1f} % | – |"]
+              "92.8 % (as reported) | – |"]
     cls = summary["classification"]
     if cls:
         lo, hi = cls["ci95"]

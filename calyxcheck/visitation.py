@@ -226,7 +226,7 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
 
 def main(visibility_parquet: str | os.PathLike, poses_parquet: str | os.PathLike,
          calyces_parquet: str | os.PathLike, video_id: str, out_parquet: str | os.PathLike,
-         conf: dict | None = None) -> pa.Table:
+         conf: dict | None = None, thresholds_json: str | os.PathLike | None = None) -> pa.Table:
     """Run the stage for one video: read the three tables, score, write ``out_parquet``.
 
     Parameters
@@ -242,12 +242,22 @@ def main(visibility_parquet: str | os.PathLike, poses_parquet: str | os.PathLike
         ``visitation/{video}.parquet``, written atomically.
     conf : dict, optional
         Overrides of :data:`DEFAULT_CONF` (the workflow passes config ``visitation``).
+        ``vs_thd: "auto"`` takes the threshold from ``thresholds_json``.
+    thresholds_json : path-like, optional
+        ``thresholds.json`` of the threshold calibration (:mod:`calyxcheck.thresholds`).
 
     Returns
     -------
     pyarrow.Table
         What was written.
     """
+    conf = dict(conf or {})
+    if conf.get("vs_thd") == "auto":
+        if thresholds_json is None:
+            raise ValueError("visitation vs_thd is 'auto' but no thresholds.json was given (the "
+                             "threshold calibration needs an annotation sheet)")
+        conf["vs_thd"] = float(json.loads(Path(thresholds_json).read_text())["vs_thd"])
+        logger.info("vs_thd %.3f from %s", conf["vs_thd"], thresholds_json)
     visibility_parquet, poses_parquet, calyces_parquet = (
         Path(p) for p in (visibility_parquet, poses_parquet, calyces_parquet))
     vis = _read_parquet(visibility_parquet, "visibility table")

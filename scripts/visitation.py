@@ -13,4 +13,5 @@ run_logged(
     snakemake.wildcards.video,  # noqa: F821
     snakemake.output.visitation,  # noqa: F821
     conf=snakemake.params.conf,  # noqa: F821
+    thresholds_json=snakemake.input.get("thresholds"),  # noqa: F821 (only with vs_thd: auto)
 )

@@ -84,3 +84,121 @@ def test_trainee_calyces_are_classified_against_annotations(run):
 def test_qa_pictures_are_written(run):
     pics = sorted((run / "qa" / "phantom-A_expert").glob("*.png"))
     assert len(pics) == 8
+
+
+# ================================================================================ cohort level
+QUERIES = ("phantom-A_expert", "phantom-A_trainee-1")
+
+
+def _db_rows(db: Path, sql: str) -> list[dict]:
+    import duckdb
+
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        cur = con.execute(sql)
+        cols = [d[0] for d in cur.description]
+        return [dict(zip(cols, r)) for r in cur.fetchall()]
+    finally:
+        con.close()
+
+
+def test_cohort_database_agrees_with_annotations(run):
+    db = run / "cohort.duckdb"
+    names = {r["table_name"] for r in _db_rows(db, "SELECT table_name FROM information_schema.tables")}
+    assert {"videos", "calyces", "visitation", "annotations", "trajectory", "missed_calyces",
+            "commonly_missed", "trainee_progress", "exploration_metrics"} <= names, names
+    cls = _db_rows(db, "SELECT * FROM classification")
+    # where the pipeline classified a calyx correctly, commonly_missed counts it as the
+    # annotation says: times_missed per calyx = annotated misses among the correct rows
+    common = {r["calyx_id"]: r for r in _db_rows(db, "SELECT * FROM commonly_missed")}
+    for calyx, row in common.items():
+        rows = [c for c in cls if c["calyx_id"] == calyx]
+        if all(c["correct"] for c in rows):
+            assert row["times_missed"] == sum(not c["annotated_visited"] for c in rows), (row, rows)
+        assert row["n_videos"] == len(QUERIES)
+    metrics = {r["video_id"]: r for r in _db_rows(db, "SELECT * FROM exploration_metrics")}
+    assert set(metrics) == set(QUERIES)
+    for video, m in metrics.items():
+        ev = _json(run / "evaluation" / f"{video}.json")
+        assert m["reliable"] and m["n_calyces"] == 4
+        assert m["duration_s"] > 5 and 10 < m["path_length_mm"] < 2000, m
+        assert abs(m["localized_fraction"] - ev["localized_fraction"]) < 1e-9
+
+
+def test_evaluation_summary(run):
+    s = _json(run / "evaluation" / "summary.json")
+    assert set(s["classification"]) >= {"n_calyces", "n_correct", "accuracy", "ci95", "vs_thd"}
+    assert s["classification"]["n_calyces"] == 8 and s["classification"]["n_correct"] >= 6, s
+    lo, hi = s["classification"]["ci95"]
+    assert lo <= s["classification"]["accuracy"] <= hi
+    q = s["query_pose_error_mm"]
+    assert set(q) >= {"mean", "median", "p90", "n_frames"} and q["median"] <= 1.5, q
+    assert s["em_query_pose_error_mm"]["mean"] <= 2.0, s["em_query_pose_error_mm"]
+    assert s["localized_fraction"] >= 0.85
+    assert s["reference"]["phantom-A"] == _json(run / "reference" / "phantom-A" / "accuracy.json")
+    md = (run / "evaluation" / "summary.md").read_text()
+    assert "Table 1" in md and "| paper | 1 | 1.0 ± 1.8 |" in md and "| calyxcheck | phantom-A |" in md
+
+
+def test_report_pictures_and_cohort_page(run, tmp_path):
+    import cv2
+
+    from calyxcheck.report import screenshot_html
+
+    for video in QUERIES:
+        img = cv2.imread(str(run / "reports" / f"{video}.png"))
+        assert img is not None and img.shape[1] >= 800, video
+    html = run / "reports" / "cohort.html"
+    text = html.read_text()
+    assert "Commonly missed calyces" in text and text.count("data:image/png;base64,") >= len(QUERIES)
+    shot = screenshot_html(html, tmp_path / "cohort.png", width=1280, height=1600)
+    img = cv2.imread(str(shot))
+    assert img.shape[:2] == (1600, 1280)
+    assert (img < 200).any(axis=2).mean() > 0.02, "the rendered page is blank"
+
+
+def _dry_run(root: Path, *configs: Path) -> dict[str, int]:
+    """Jobs a dry run would run, by rule (from Snakemake's job table)."""
+    import re
+
+    proc = subprocess.run(
+        [str(SNAKEMAKE), "--snakefile", str(REPO / "Snakefile"), "-d", str(root / "work"), "-n",
+         "--cores", "2", "--configfile", str(root / "data" / "config.yaml"),
+         *(str(c) for c in configs)],
+        capture_output=True, text=True, timeout=600, check=False)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text[-4000:]
+    table = text.split("Job stats:")[1].split("total")[0] if "Job stats:" in text else ""
+    return {m[1]: int(m[2]) for m in re.finditer(r"^(\w+)\s+(\d+)$", table, re.M)}
+
+
+def test_a_new_trainee_video_plans_only_its_jobs_and_the_cohort(run):
+    import shutil
+
+    root = run.parent
+    data = root / "data"
+    rows = (data / "videos.tsv").read_text().splitlines()
+    header = rows[0].split("\t")
+    row = dict(zip(header, next(r for r in rows if r.startswith("phantom-A_trainee-1\t")).split("\t")))
+    shutil.copy(Path(row["path"]) if Path(row["path"]).is_absolute() else data / row["path"],
+                data / "videos" / "phantom-A_trainee-9.mp4")
+    row.update(video_id="phantom-A_trainee-9", operator_id="trainee-9",
+               path=str(data / "videos" / "phantom-A_trainee-9.mp4"), em_path="")
+    sheet = data / "videos_plus_one.tsv"
+    sheet.write_text("\n".join(rows + ["\t".join(row[h] for h in header)]) + "\n")
+    override = root / "plus_one.yaml"
+    override.write_text(f"samples: {sheet}\n")
+    jobs = _dry_run(root, override)
+    per_video = {"frames", "localize", "visibility", "visitation", "qa", "evaluate", "video_report"}
+    cohort_level = {"cohort", "summary", "cohort_report", "all"}
+    assert jobs == {rule: 1 for rule in per_video | cohort_level}, jobs
+
+
+def test_a_changed_parameter_reruns_exactly_the_jobs_that_read_it(run):
+    root = run.parent
+    override = root / "dwell.yaml"
+    override.write_text("visitation: {min_dwell_s: 3.0}\n")
+    jobs = _dry_run(root, override)
+    n = len(QUERIES)
+    assert jobs == {"visitation": n, "evaluate": n, "video_report": n, "cohort": 1,
+                    "summary": 1, "cohort_report": 1, "all": 1}, jobs

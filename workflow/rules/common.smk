@@ -238,9 +238,83 @@ def all_targets(wildcards):
     scopes = {v["scope_id"] for v in VIDEOS.values()}
     return ([frames_table(video) for video in VIDEOS] + [ct_mesh(p) for p in PHANTOMS]
             + [intrinsics(s) for s in sorted(scopes)] + reference_targets(wildcards)
-            + query_targets(wildcards))
+            + query_targets(wildcards) + (cohort_targets(wildcards) if query_videos() else []))
 
 
 def reference_targets(wildcards):
     """Stage 1 of every phantom that has reference videos (target rule ``reference``)."""
     return [accuracy_json(p) for p in PHANTOMS if references_of(p)]
+
+
+# ------------------------------------------------------------------------------- cohort level
+def annotated_videos():
+    """Query videos that have rows in the annotation sheet (read once, when the DAG is built)."""
+    global _ANNOTATED
+    if _ANNOTATED is None:
+        _ANNOTATED = set()
+        if ANNOTATIONS_TSV:
+            if not Path(ANNOTATIONS_TSV).is_file():
+                logger.warning(f"the annotation sheet {ANNOTATIONS_TSV} does not exist; nothing "
+                               f"is evaluated against annotations")
+            else:
+                from calyxcheck.io import read_sheet
+
+                try:
+                    _ANNOTATED = {r.get("video_id") for r in read_sheet(ANNOTATIONS_TSV)}
+                except SheetError as e:
+                    raise WorkflowError(str(e)) from None
+    return [v for v in query_videos() if v in _ANNOTATED]
+
+
+_ANNOTATED = None
+AUTO_THRESHOLD = config["visitation"]["vs_thd"] == "auto"
+THRESHOLDS_JSON = f"{RESULTS}/thresholds.json"
+
+
+def visitation_threshold(wildcards):
+    """With visitation.vs_thd auto, the visitation rule waits for the calibrated threshold."""
+    return {"thresholds": THRESHOLDS_JSON} if AUTO_THRESHOLD else {}
+
+
+def phantom_file(video, name):
+    return f"{RESULTS}/reference/{VIDEOS[video]['phantom_id']}/{name}"
+
+
+def threshold_inputs(wildcards):
+    videos = annotated_videos()
+    if not videos:
+        raise WorkflowError("visitation.vs_thd is auto, but no query video has annotations "
+                            f"({ANNOTATIONS_TSV or 'config annotations is not set'}); set a "
+                            "number instead")
+    return {**{f"visibility_{v}": f"{RESULTS}/visibility/{v}.parquet" for v in videos},
+            **{f"poses_{v}": f"{RESULTS}/poses/{v}.parquet" for v in videos},
+            **{f"calyces_{v}": phantom_file(v, "calyces.parquet") for v in videos}}
+
+
+def query_phantoms():
+    return sorted({VIDEOS[v]["phantom_id"] for v in query_videos()})
+
+
+def has_ground_truth():
+    """Whether an evaluation summary can say anything: annotations, EM tracks or synthetic
+    ground-truth poses of the query videos."""
+    return bool(annotated_videos() or any(em_track_of(v) for v in query_videos())
+                or (GROUND_TRUTH_DIR and any(
+                    (Path(GROUND_TRUTH_DIR) / "poses" / f"{v}.parquet").is_file()
+                    for v in query_videos())))
+
+
+def gt_poses_of(video):
+    if not GROUND_TRUTH_DIR:
+        return None
+    p = Path(GROUND_TRUTH_DIR) / "poses" / f"{video}.parquet"
+    return str(p) if p.is_file() else None
+
+
+def cohort_targets(wildcards):
+    """The cohort database, per-video pictures, the cohort page and, with truth, the summary."""
+    out = [f"{RESULTS}/cohort.duckdb", f"{RESULTS}/reports/cohort.html"]
+    out += [f"{RESULTS}/reports/{v}.png" for v in query_videos()]
+    if has_ground_truth():
+        out.append(f"{RESULTS}/evaluation/summary.json")
+    return out

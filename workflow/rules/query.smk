@@ -62,6 +62,7 @@ rule visibility:
 
 rule visitation:
     input:
+        unpack(visitation_threshold),
         visibility=f"{RESULTS}/visibility/{{video}}.parquet",
         poses=f"{RESULTS}/poses/{{video}}.parquet",
         calyces=reference_file("calyces.parquet"),

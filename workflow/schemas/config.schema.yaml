@@ -521,10 +521,16 @@ properties:
     default: {}
     properties:
       vs_thd:
-        description: Visited when the score (seen share of the calyx's vertices) is above this.
-        type: number
-        minimum: 0
-        maximum: 1
+        description: >-
+          Visited when the score (seen share of the calyx's vertices) is above this; `auto`
+          learns it from the annotations by repeated k-fold cross-validation (block
+          `thresholds`, written to results/thresholds.json).
+        oneOf:
+          - type: number
+            minimum: 0
+            maximum: 1
+          - type: string
+            enum: [auto]
         default: 0.45
       min_view_share:
         description: >-
@@ -566,5 +572,55 @@ properties:
         description: Seeds the sampling.
         type: integer
         default: 0
+
+  thresholds:
+    description: >-
+      Threshold calibration (used when visitation.vs_thd is `auto` and annotations exist) --
+      the paper's repeated k-fold cross-validation.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      folds:
+        description: Folds per repeat (stratified by the annotation).
+        type: integer
+        minimum: 2
+        default: 5
+      repeats:
+        description: Repeats, each with a new random split; the accuracy's CI is over them.
+        type: integer
+        minimum: 1
+        default: 5
+      seed:
+        description: Seeds the splits.
+        type: integer
+        default: 0
+
+  cohort:
+    description: Stage 'cohort' -- the DuckDB database of the whole cohort.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      min_localized_fraction:
+        description: >-
+          A query video with a smaller share of localized frames is marked unreliable and left
+          out of the missed-calyx views (the pipeline could not follow it).
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.3
+
+  report:
+    description: Stage 'report' -- per-video pictures and the cohort HTML page.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      view_px:
+        description: Size of each rendered view of the CT mesh in the per-video picture (px).
+        type: integer
+        minimum: 64
+        default: 460
 
 required: [samples, phantoms, results, calibration]
