@@ -169,16 +169,17 @@ def _scan(video_path: Path, stride: int, threads: int):
         cap.release()
     if n == 0:
         raise VideoError(f"{video_path}: the video has no frames that can be decoded")
+    if reported > 0 and n < 0.98 * reported:
+        # The container promised more frames than could be decoded: a truncated or damaged
+        # file. Going on would score the trainee on part of the exploration, silently.
+        raise VideoError(f"{video_path}: only {n} of {int(reported)} frames (as the container lists) "
+                         f"could be decoded -- the file is truncated or damaged")
     if n < stride:
         raise VideoError(f"{video_path}: the video has {n} frame(s), fewer than the stride "
                          f"{stride}; only frame 0 would be kept -- lower frames.stride")
     if not math.isfinite(fps) or fps <= 0:
         raise VideoError(f"{video_path}: the video has no valid frame rate ({fps!r}); frame times "
                          "cannot be computed")
-    if reported > 0 and n < 0.98 * reported:
-        # The container promised more frames than could be decoded: usually a truncated file.
-        logger.warning("%s: decoded %d frames but the container reports %d; the file may be "
-                       "truncated", video_path, n, int(reported))
     return n, fps, peak
 
 

@@ -179,14 +179,20 @@ def run_logged(log_path: str | os.PathLike, what: str, func, *args, **kwargs):
     # progress) interleave in the job's log instead of overwriting each other
     logging.basicConfig(filename=str(log_path), filemode="a", level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
+    console = os.dup(2)
     stderr_fd = os.open(log_path, os.O_WRONLY | os.O_APPEND)
     os.dup2(stderr_fd, 2)
     os.close(stderr_fd)
     try:
         return func(*args, **kwargs)
-    except Exception:
-        logging.getLogger("calyxcheck.rule").exception("%s failed", what)
+    except Exception as e:
+        # one line in the log (the traceback follows once, from the uncaught exception) and the
+        # same line on the console, where Snakemake itself only says "check log file(s)"
+        logging.getLogger("calyxcheck.rule").error("%s failed: %s", what, e)
+        os.write(console, f"calyxcheck: {what} failed: {e}\n  (log: {log_path})\n".encode())
         raise
+    finally:
+        os.close(console)
 
 
 def merge_conf(defaults: dict, conf: dict | None, what: str) -> dict:

@@ -240,7 +240,8 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     models = _map(pycolmap, db_path, frames_root, tmp, conf)
     timings["mapping_s"] = time.perf_counter() - t
     if not models:
-        raise ReconstructionError(f"COLMAP reconstructed no model from {len(keyframes)} keyframes "
+        raise ReconstructionError(f"{out_dir}: COLMAP reconstructed no model from "
+                                  f"{len(keyframes)} keyframes of {', '.join(dict.fromkeys(videos))} "
                                   f"({n_verified} verified pairs)")
     best = max(models.values(), key=lambda r: r.num_reg_images())
     sfm_dir = out_dir / "sfm"
@@ -279,8 +280,14 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     log.info("largest model: %d/%d keyframes (%.1f %%), %d points, %.2f px; %s", len(registered),
              len(keyframes), 100 * frac, summary["n_points"], summary["reprojection_px"], summary["timings_s"])
     if frac < conf["min_registered_fraction"]:
+        per_video = {v: [0, 0] for v in dict.fromkeys(videos)}
+        for v, n in zip(videos, names):
+            per_video[v][0] += n in registered
+            per_video[v][1] += 1
+        which = ", ".join(f"{v} {k}/{m}" for v, (k, m) in per_video.items())
         raise ReconstructionError(
-            f"only {100 * frac:.0f} % of {len(keyframes)} keyframes registered in the largest model "
+            f"{out_dir}: only {100 * frac:.0f} % of {len(keyframes)} keyframes of the reference "
+            f"videos ({which} registered) are in the largest model "
             f"(minimum {100 * conf['min_registered_fraction']:.0f} %); the reference videos may be too "
             f"blurred or too fast, or need more pairs (reconstruct.retrieval_k)")
     return summary

@@ -82,7 +82,10 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     if piecewise:
         # the best global hypothesis, judged after the piecewise correction rather than now
         reg_conf = {**reg_conf, "min_fitness": 0.0, "max_rmse_mm": 1e9, "max_outside_fraction": 1.0}
-    result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
+    try:
+        result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
+    except RegistrationError as e:
+        raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
     T = np.asarray(result["ct_from_sfm"], float)
     scale, R, t = similarity_parts(T)
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))

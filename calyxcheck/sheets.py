@@ -203,9 +203,10 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
     SheetError
         Listing every problem found, each with sheet, line and id: a malformed sheet, a missing
         column, an invalid id (``a/b``, ``..``, ``x y``), a duplicate id, a schema violation, an
-        impossible date, an unknown ``phantom_id``, a query video whose phantom has no reference
-        video, a ``scope_id`` without an entry in ``calibration.scopes``, a missing video file,
-        an empty video sheet.
+        impossible date, an unknown ``phantom_id``, a ``scope_id`` without an entry in
+        ``calibration.scopes``, a missing video file, an empty video sheet. (A query video whose
+        phantom has no reference video is not an error here: the workflow leaves it out with a
+        warning.)
     """
     samples_path = Path(samples_path).resolve()
     phantoms_path = Path(phantoms_path).resolve()
@@ -264,14 +265,8 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
         if vid not in videos:
             videos[vid] = row
 
-    # A query is localised in its phantom's reference model, so the phantom needs a reference.
-    with_reference = {r["phantom_id"] for r in videos.values() if r["role"] == "reference"}
-    for vid, row in videos.items():
-        if row["role"] == "query" and row["phantom_id"] in phantoms \
-                and row["phantom_id"] not in with_reference:
-            problems.add(samples_path, row["line"],
-                         f"query video of phantom {row['phantom_id']!r}, which has no reference "
-                         "video (no row with role 'reference' for it)", f"video_id {vid!r}")
+    # A query of a phantom without a reference video cannot be localized; the workflow leaves it
+    # out with a warning (common.smk query_videos) rather than stopping the whole cohort.
 
     problems.raise_if_any()
     return videos, phantoms

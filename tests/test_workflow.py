@@ -157,8 +157,6 @@ BAD_SHEETS = {
     "duplicate id": (VIDEO_ROWS + [VIDEO_ROWS[1]], r"line 4: duplicate video_id 'q1' \(first on line 3\)"),
     "id case clash": (VIDEO_ROWS + [_set(1, "video_id", "Q1")[1]], r"line 4: video_id 'Q1' differs from 'q1'"),
     "unknown phantom": (_set(1, "phantom_id", "P9"), r"line 3 \(video_id 'q1'\): phantom_id 'P9' is not in .*phantoms\.tsv"),
-    "query without reference": ([_set(0, "phantom_id", "P2")[0], VIDEO_ROWS[1]],
-                                r"line 3 \(video_id 'q1'\): query video of phantom 'P1', which has no reference"),
     "unknown scope": (_set(1, "scope_id", "scope-B"), r"line 3 \(video_id 'q1'\): scope_id 'scope-B' has no calibration image folder"),
     "missing video": (_set(1, "path", "videos/missing.mp4"), r"line 3 \(video_id 'q1'\): video file not found: .*missing\.mp4"),
     "slash": (_set(1, "video_id", "a/b"), r"line 3: video_id 'a/b' is not a valid id"),

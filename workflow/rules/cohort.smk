@@ -8,7 +8,7 @@
 rule thresholds:
     input:
         unpack(threshold_inputs),
-        annotations=ANNOTATIONS_TSV or [],
+        annotations=annotations_file,
     output:
         thresholds=THRESHOLDS_JSON,
     log:
@@ -33,7 +33,7 @@ rule cohort:
         poses=lambda wc: [f"{RESULTS}/poses/{v}.parquet" for v in query_videos()],
         calyces=lambda wc: [f"{RESULTS}/reference/{p}/calyces.parquet" for p in query_phantoms()],
         samples=SAMPLES_TSV,
-        annotations=ANNOTATIONS_TSV or [],
+        annotations=annotations_file,
     output:
         db=f"{RESULTS}/cohort.duckdb",
     log:

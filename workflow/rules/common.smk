@@ -223,8 +223,11 @@ def video_gt_poses(wildcards):
     return str(p) if p.is_file() else []
 
 
-def annotations_file(wildcards):
-    return ANNOTATIONS_TSV or []
+def annotations_file(wildcards=None):
+    """The annotation sheet, or none when the config names none or it does not exist (the
+    evaluation against annotations is then skipped, with one warning; nothing fails)."""
+    annotated_videos()                       # warns once when the configured file is missing
+    return ANNOTATIONS_TSV if ANNOTATIONS_TSV and Path(ANNOTATIONS_TSV).is_file() else []
 
 
 def query_targets(wildcards):

@@ -405,9 +405,16 @@ properties:
     default: {}
     properties:
       features:
-        description: Extractor settings; null uses those the reference model was built with.
+        description: >-
+          Extractor settings (the keys of reconstruct.features); null uses those the reference
+          model was built with.
         type: [object, "null"]
         default: null
+        properties:
+          type:
+            description: Feature backend (as in reconstruct.features).
+            type: string
+            enum: [sift]
       min_sharpness_rel:
         description: Frames below this share of the video's median sharpness are `blurred`.
         type: number
