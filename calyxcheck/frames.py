@@ -403,6 +403,8 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
     """
     video_path = Path(video_path)
     out_dir = Path(out_dir)
+    if isinstance(stride, float) and stride.is_integer():
+        stride = int(stride)              # JSON Schema's "integer" admits 2.0
     if not isinstance(stride, (int, np.integer)) or isinstance(stride, bool) or stride < 1:
         raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
     if image_format not in ("jpg", "png"):

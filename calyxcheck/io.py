@@ -179,6 +179,14 @@ def run_logged(log_path: str | os.PathLike, what: str, func, *args, **kwargs):
     # progress) interleave in the job's log instead of overwriting each other
     logging.basicConfig(filename=str(log_path), filemode="a", level=logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s", force=True)
+    # SIGTERM (Snakemake stopping, a cluster's time limit) becomes SystemExit, so that the
+    # atomic writers' cleanup runs and no temporary file is left beside an output
+    import signal
+
+    def _terminate(signum, frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _terminate)
     console = os.dup(2)
     stderr_fd = os.open(log_path, os.O_WRONLY | os.O_APPEND)
     os.dup2(stderr_fd, 2)

@@ -13,6 +13,7 @@ from the actual ids, in the workflow's ``wildcard_constraints``.
 from __future__ import annotations
 
 import datetime as dt
+import math
 import os
 import re
 from collections.abc import Mapping
@@ -35,7 +36,7 @@ __all__ = [
 #: A letter or digit, then letters, digits, ``_ . -``; no ``..`` anywhere (so no ``..`` path part
 #: and no hidden file names). Keep in sync with ``$defs.id`` in ``workflow/schemas/*.schema.yaml``
 #: (a test compares them).
-ID_PATTERN = r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9_.-]*$"
+ID_PATTERN = r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9_.-]*(?!\n)$"
 ID_MAX_LEN = 128
 _ID_RE = re.compile(ID_PATTERN)
 
@@ -45,6 +46,29 @@ VIDEO_COLUMNS = ("video_id", "phantom_id", "role", "operator_id", "speed", "guid
 PHANTOM_COLUMNS = ("phantom_id", "ct_path", "calyx_table")
 ID_COLUMNS_VIDEOS = ("video_id", "phantom_id", "operator_id", "scope_id")
 ID_COLUMNS_PHANTOMS = ("phantom_id",)
+
+
+def check_config_values(config, path: str = "config") -> None:
+    """Raise ValueError naming every number in ``config`` that is NaN or infinite.
+
+    JSON Schema's ``minimum``/``maximum`` cannot catch NaN (every comparison with it is false),
+    and a NaN threshold would pass silently into the stages (``score > nan`` is never true).
+    """
+    bad = []
+
+    def walk(node, where):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{where}.{k}")
+        elif isinstance(node, (list, tuple)):
+            for i, v in enumerate(node):
+                walk(v, f"{where}[{i}]")
+        elif isinstance(node, float) and not math.isfinite(node):
+            bad.append(f"{where} = {node}")
+
+    walk(config, path)
+    if bad:
+        raise ValueError("config values must be finite numbers: " + ", ".join(bad))
 
 
 def check_id(value: str) -> str | None:

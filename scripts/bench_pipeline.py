@@ -51,7 +51,8 @@ def main(results: Path) -> int:
               f"{(reg['s'] if reg else float('nan')):>10.0f}{total:>10.0f}"
               f"{total * 2000 / max(frames, 1):>10.0f}"
               f"{(rec['max_rss'] if rec and rec['max_rss'] else float('nan')):>8.0f}")
-    poses = sorted((results / "poses").glob("*.parquet")) if (results / "poses").is_dir() else []
+    poses = sorted(p for p in (results / "poses").glob("*.parquet")
+                   if not p.name.startswith(".")) if (results / "poses").is_dir() else []
     if poses:
         import pyarrow.parquet as pq
 

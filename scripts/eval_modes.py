@@ -30,7 +30,8 @@ def main(results: Path, annotations: Path) -> int:
     truth: dict[tuple[str, int], tuple[bool, str]] = {}
     for r in read_sheet(annotations):
         truth[(r["video_id"], int(r["calyx_label"]))] = (r["visited"].strip() in ("1", "true"), r.get("intent", ""))
-    videos = sorted(p.stem for p in (results / "visibility").glob("*.parquet"))
+    videos = sorted(p.stem for p in (results / "visibility").glob("*.parquet")
+                    if not p.name.startswith("."))  # not an interrupted writer's temporary
     if not videos:
         print(f"{results}: no visibility tables", file=sys.stderr)
         return 1

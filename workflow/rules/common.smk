@@ -8,10 +8,14 @@ from snakemake.logging import logger
 from snakemake.utils import validate
 
 from calyxcheck.io import SheetError
-from calyxcheck.sheets import load_samples, wildcard_regex
+from calyxcheck.sheets import check_config_values, load_samples, wildcard_regex
 
 
 validate(config, schema="../schemas/config.schema.yaml")
+try:
+    check_config_values(config)           # NaN passes every JSON Schema bound
+except ValueError as e:
+    raise WorkflowError(str(e)) from None
 
 SCRIPTS = Path(workflow.basedir) / "scripts"
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"

@@ -13,7 +13,7 @@ $defs:
       Identifier used in output paths: a letter or digit, then letters, digits, '_', '.' or '-',
       with no '..'; at most 128 characters.
     type: string
-    pattern: "^(?!.*\\.\\.)[A-Za-z0-9][A-Za-z0-9_.-]*$"
+    pattern: "^(?!.*\\.\\.)[A-Za-z0-9][A-Za-z0-9_.-]*(?!\\n)$"
     maxLength: 128
   path:
     description: A file or folder path; relative paths are relative to the working directory.
@@ -409,12 +409,39 @@ properties:
           Extractor settings (the keys of reconstruct.features); null uses those the reference
           model was built with.
         type: [object, "null"]
+        additionalProperties: false
         default: null
         properties:
           type:
-            description: Feature backend (as in reconstruct.features).
+            description: Feature backend.
             type: string
             enum: [sift]
+          max_keypoints:
+            description: Strongest keypoints kept per frame.
+            type: integer
+            minimum: 50
+          contrast_threshold:
+            description: >-
+              SIFT contrast threshold (OpenCV units). The default 0.04 of natural images finds
+              ~40 features on a realistic phantom wall; 0.01 finds several hundred.
+            type: number
+            exclusiveMinimum: 0
+          edge_threshold:
+            description: SIFT edge threshold.
+            type: number
+            exclusiveMinimum: 0
+          clahe_clip:
+            description: CLAHE clip limit applied before detection (0 disables it).
+            type: number
+            minimum: 0
+          ratio:
+            description: Lowe's ratio test threshold for matching.
+            type: number
+            exclusiveMinimum: 0
+            maximum: 1
+          mutual:
+            description: Keep only mutual nearest-neighbour matches.
+            type: boolean
       min_sharpness_rel:
         description: Frames below this share of the video's median sharpness are `blurred`.
         type: number

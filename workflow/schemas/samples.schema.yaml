@@ -11,7 +11,7 @@ $defs:
       Identifier used in output paths: a letter or digit, then letters, digits, '_', '.' or '-',
       with no '..'; at most 128 characters.
     type: string
-    pattern: "^(?!.*\\.\\.)[A-Za-z0-9][A-Za-z0-9_.-]*$"
+    pattern: "^(?!.*\\.\\.)[A-Za-z0-9][A-Za-z0-9_.-]*(?!\\n)$"
     maxLength: 128
 
 properties:
