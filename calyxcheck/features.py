@@ -123,32 +123,43 @@ def make_extractor(conf: dict | None):
 
 
 def verify_pair(kp1: np.ndarray, kp2: np.ndarray, matches: np.ndarray, camera,
-                threshold_px: float = 1.0, confidence: float = 0.999):
+                threshold_px: float = 1.0, confidence: float = 0.999,
+                normalized: tuple[np.ndarray, np.ndarray] | None = None, pose: bool = True,
+                method: int = cv2.USAC_MAGSAC):
     """Essential-matrix RANSAC (OpenCV USAC-MAGSAC) of one image pair of the same camera.
 
     kp1, kp2 : (n, 2), (m, 2) pixel keypoints; matches : (k, 2) indices; camera : the
     :class:`~calyxcheck.camera.Camera` (its distortion is removed first, so the threshold holds
     across the whole wide-angle field). Returns ``(inlier_mask (k,) bool, E (3, 3) or None,
     R (3, 3), t (3,))`` with ``x2 ~ R x1 + t`` (camera 2 from camera 1, unit-length t).
+    ``normalized``, optional: :func:`normalized_keypoints` of ``kp1`` and ``kp2``, for callers
+    that verify one image against many (the undistortion is then done once per image).
+    ``pose=False`` skips ``recoverPose`` (R and t are then identity and zero) for callers that
+    only need the inliers; ``method`` is the OpenCV robust estimator.
     """
     k = len(matches)
     none = (np.zeros(k, bool), None, np.eye(3), np.zeros(3))
     if k < 8:
         return none
-    n1 = _normalized(camera, kp1[matches[:, 0]])
-    n2 = _normalized(camera, kp2[matches[:, 1]])
+    if normalized is None:
+        n1 = normalized_keypoints(camera, kp1[matches[:, 0]])
+        n2 = normalized_keypoints(camera, kp2[matches[:, 1]])
+    else:
+        n1, n2 = normalized[0][matches[:, 0]], normalized[1][matches[:, 1]]
     thr = threshold_px / float(np.sqrt(camera.fx * camera.fy))
-    E, inl = cv2.findEssentialMat(n1, n2, np.eye(3), cv2.USAC_MAGSAC, confidence, thr)
+    E, inl = cv2.findEssentialMat(n1, n2, np.eye(3), method, confidence, thr)
     if E is None or inl is None or E.shape != (3, 3):
         return none
     inl = inl.ravel().astype(bool)
+    if not pose:
+        return inl, E, np.eye(3), np.zeros(3)
     # recoverPose's cheirality test is not used to prune inliers: on the rotation-dominated
     # motion of a deflecting scope tip it rejects most correct matches (tiny baseline)
     _, R, t, _ = cv2.recoverPose(E, n1, n2, np.eye(3), mask=inl.astype(np.uint8).copy())
     return inl, E, R, t.ravel()
 
 
-def _normalized(camera, uv: np.ndarray) -> np.ndarray:
+def normalized_keypoints(camera, uv: np.ndarray) -> np.ndarray:
     """(n, 2) pixels -> (n, 2) undistorted normalized image coordinates (float64)."""
     xyd = np.stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy], axis=1)
     return camera.undistort_normalized(xyd.astype(np.float64))

@@ -62,6 +62,7 @@ from .features import (
     descriptors_to_uint8,
     make_extractor,
     match,
+    normalized_keypoints,
     verify_pair,
 )
 from .features import make_conf as feature_conf
@@ -97,10 +98,11 @@ DEFAULT_CONF = {
     "prior_k": 5,                # plus the reference images nearest the last accepted pose
     "vocabulary_size": 64,       # VLAD words (trained on the reference descriptors)
     "vocabulary_samples": 10000,  # descriptors sampled to train it (k-means++ cost grows with it)
-    "max_survivors": 4,          # stop matching once this many candidates survived (0: all)
+    "max_survivors": 3,          # stop matching once this many candidates survived (0: all)
     "min_inliers": 15,           # essential-matrix inliers for a candidate to survive
     "min_inlier_ratio": 0.25,    # ... and inliers / matches
     "ransac_px": 1.0,            # essential-matrix RANSAC threshold, px (undistorted)
+    "essential_method": "fast",  # OpenCV robust estimator of that filter (_ESSENTIAL_METHODS)
     "pnp_max_error_px": 4.0,     # PnP RANSAC reprojection threshold, px at 256 px image width
     "min_pnp_inliers": 20,       # PnP inliers to accept a pose
     "max_speed_mm_s": 135.0,     # speed filter: the paper's maximum scope-tip speed
@@ -108,6 +110,10 @@ DEFAULT_CONF = {
     "max_gap_s": 0.5,            # main(): bridge gaps shorter than this (0: no bridging)
     "seed": 0,                   # vocabulary sampling, k-means and PnP RANSAC
 }
+
+_ESSENTIAL_METHODS = {"magsac": cv2.USAC_MAGSAC, "fast": cv2.USAC_FAST,
+                      "default": cv2.USAC_DEFAULT, "accurate": cv2.USAC_ACCURATE,
+                      "ransac": cv2.RANSAC}
 
 REASONS = ("blurred", "too_few_features", "no_retrieval_match", "pnp_failed", "too_few_inliers",
            "outside_mesh", "too_fast")
@@ -488,6 +494,9 @@ class _Localizer:
         est.ransac.random_seed = int(conf["seed"])
         self.est_options = est
         self.ref_options = pycolmap.AbsolutePoseRefinementOptions()
+        # undistorted normalized keypoints of the reference frames, computed when a frame is
+        # first a candidate (the undistortion is fixed-point iteration, ~1.5 ms per call)
+        self._ref_normalized: dict[int, np.ndarray] = {}
         self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s"), 0.0)
         self.n_candidates = self.n_survivors = 0
 
@@ -516,6 +525,7 @@ class _Localizer:
         # steps 3-4: matching, the essential-matrix filter, and 2D-3D correspondences
         corr_q, corr_p, weight = [], [], []
         tried = 0
+        q_norm = None
         for i in cand:
             if conf["max_survivors"] and len(corr_q) >= conf["max_survivors"]:
                 break
@@ -524,8 +534,14 @@ class _Localizer:
                       self.fconf["ratio"], self.fconf["mutual"])
             if len(m) < conf["min_inliers"]:
                 continue
+            if q_norm is None:
+                q_norm = normalized_keypoints(self.camera, q.keypoints)
+            if i not in self._ref_normalized:
+                self._ref_normalized[i] = normalized_keypoints(self.camera, index.keypoints[i])
             inl, _, _, _ = verify_pair(q.keypoints, index.keypoints[i], m, self.camera,
-                                       float(conf["ransac_px"]))
+                                       float(conf["ransac_px"]),
+                                       normalized=(q_norm, self._ref_normalized[i]),
+                                       pose=False, method=_ESSENTIAL_METHODS[conf["essential_method"]])
             n_inl = int(inl.sum())
             if n_inl < conf["min_inliers"] or n_inl < conf["min_inlier_ratio"] * len(m):
                 continue

@@ -477,9 +477,10 @@ properties:
         description: >-
           Stop matching a query frame once this many reference frames passed the
           essential-matrix filter (the temporal-prior frames are tried first); 0 tries all.
+          3 rather than 4 saved ~8 ms per frame at the same pose error on the demo.
         type: integer
         minimum: 0
-        default: 4
+        default: 3
       min_inliers:
         description: Essential-matrix inliers a retrieved reference frame needs to be used.
         type: integer
@@ -496,6 +497,13 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 1.0
+      essential_method:
+        description: >-
+          OpenCV robust estimator of the essential-matrix filter. `fast` (USAC_FAST) took 3 ms
+          per candidate against MAGSAC's 4.6 ms here, with the same inliers' pose error.
+        type: string
+        enum: [fast, magsac, default, accurate, ransac]
+        default: fast
       pnp_max_error_px:
         description: PnP RANSAC threshold in px at 256 px image width (scaled with the width).
         type: number
