@@ -202,3 +202,25 @@ def test_a_changed_parameter_reruns_exactly_the_jobs_that_read_it(run):
     n = len(QUERIES)
     assert jobs == {"visitation": n, "evaluate": n, "video_report": n, "cohort": 1,
                     "summary": 1, "cohort_report": 1, "all": 1}, jobs
+
+
+def test_auto_threshold_is_learned_from_the_annotations(run):
+    root = run.parent
+    override = root / "auto.yaml"
+    override.write_text("visitation: {vs_thd: auto}\n")
+    proc = subprocess.run(
+        [str(SNAKEMAKE), "--snakefile", str(REPO / "Snakefile"), "-d", str(root / "work"),
+         "--cores", "1", "--configfile", str(root / "data" / "config.yaml"), str(override),
+         str(run / "thresholds.json")],
+        capture_output=True, text=True, timeout=600, check=False)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    t = _json(run / "thresholds.json")
+    assert t["n_calyces"] == 8 and t["n_missed"] == 2, t
+    assert t["folds"] == 5 and t["repeats"] == 5 and len(t["accuracy"]["per_repeat"]) == 5
+    assert t["mean_score_missed"] < t["vs_thd"] < t["mean_score_visited"], t
+    lo, hi = t["accuracy"]["ci95"]
+    assert lo <= t["accuracy"]["mean"] <= hi and t["accuracy"]["mean"] >= 0.75, t
+    # the learned threshold feeds every visitation job, nothing upstream of it
+    jobs = _dry_run(root, override)
+    assert jobs.get("visitation") == len(QUERIES) and "thresholds" not in jobs, jobs
+    assert not {"localize", "visibility", "frames"} & set(jobs), jobs
