@@ -59,6 +59,7 @@ import sys
 from pathlib import Path
 
 from .io import atomic_path, merge_conf, read_sheet
+from .sheets import read_annotations
 
 __all__ = [
     "DEFAULT_CONF",
@@ -178,28 +179,14 @@ _VIEWS_SQL = {
 
 
 def _load_annotations(con, annotations) -> bool:
-    rows = read_sheet(annotations)
+    rows = read_annotations(annotations)
     if not rows:
         return False
-    need = {"video_id", "calyx_label", "visited"}
-    if not need <= set(rows[0]):
-        raise ValueError(f"{annotations}: the annotation sheet needs the columns "
-                         f"{', '.join(sorted(need))}; it has {', '.join(rows[0])}")
     _q(con, "CREATE TABLE annotations (video_id VARCHAR, calyx_id INTEGER, calyx_name VARCHAR, "
             "annotated_visited BOOLEAN, intent VARCHAR)")
-    out = []
-    for i, r in enumerate(rows, start=2):
-        try:
-            calyx = int(r["calyx_label"])
-        except ValueError:
-            raise ValueError(f"{annotations}, line {i}: calyx_label {r['calyx_label']!r} is not an "
-                             f"integer label") from None
-        flag = str(r["visited"]).strip().lower()
-        if flag not in ("0", "1", "true", "false", "yes", "no"):
-            raise ValueError(f"{annotations}, line {i}: visited must be 0/1, got {r['visited']!r}")
-        out.append((r["video_id"], calyx, r.get("calyx_name") or None,
-                    flag in ("1", "true", "yes"), r.get("intent") or None))
-    con.executemany("INSERT INTO annotations VALUES (?, ?, ?, ?, ?)", out)
+    con.executemany("INSERT INTO annotations VALUES (?, ?, ?, ?, ?)",
+                    [(r["video_id"], r["calyx_id"], r["calyx_name"], r["visited"], r["intent"])
+                     for r in rows])
     return True
 
 

@@ -35,8 +35,9 @@ import pyarrow.parquet as pq
 
 from .accuracy import em_pose_error, pose_error
 from .camera import camera_center, qt_to_pose
-from .io import atomic_write_json, read_sheet
+from .io import atomic_write_json
 from .reference import read_em_track, read_pose_table
+from .sheets import read_annotations
 
 log = logging.getLogger(__name__)
 
@@ -113,26 +114,21 @@ def evaluate_em(poses, em_path: str | os.PathLike, seed: int = 0) -> dict | None
 def evaluate_classification(visitation, annotations_tsv: str | os.PathLike, video_id: str) -> dict | None:
     """Per-calyx agreement of ``visited`` with the expert annotation; None when the sheet has no
     rows for this video."""
-    rows = [r for r in read_sheet(annotations_tsv) if r.get("video_id") == video_id]
+    rows = [r for r in read_annotations(annotations_tsv) if r["video_id"] == video_id]
     if not rows:
         return None
-    for r in rows:
-        if not {"calyx_label", "visited"} <= set(r):
-            raise ValueError(f"{annotations_tsv}: the annotations need the columns video_id, "
-                             f"calyx_label, visited")
     ours = {int(c): bool(v) for c, v in zip(visitation["calyx_id"].to_pylist(),
                                             visitation["visited"].to_pylist())}
     scores = dict(zip(visitation["calyx_id"].to_pylist(), visitation["score"].to_pylist()))
     out = []
     for r in rows:
-        c = int(r["calyx_label"])
+        c, truth = r["calyx_id"], r["visited"]
         if c not in ours:
             raise ValueError(f"{annotations_tsv}: {video_id} calyx {c} is not a calyx of the "
                              f"phantom's CT mesh")
-        truth = str(r["visited"]).strip().lower() in ("1", "true", "yes")
         out.append({"calyx_id": c, "annotated_visited": truth, "visited": ours[c],
                     "score": float(scores[c]), "correct": ours[c] == truth,
-                    "intent": r.get("intent") or None})
+                    "intent": r["intent"]})
     n_ok = sum(o["correct"] for o in out)
     return {"n_calyces": len(out), "n_correct": n_ok, "accuracy": n_ok / len(out), "calyces": out}
 

@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from calyxcheck.io import SheetError, read_sheet_rows
+from calyxcheck.io import SheetError, read_sheet, read_sheet_rows
 
 __all__ = [
     "ID_COLUMNS_PHANTOMS",
@@ -294,3 +294,39 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
 
     problems.raise_if_any()
     return videos, phantoms
+
+
+_TRUE, _FALSE = ("1", "true", "yes"), ("0", "false", "no")
+
+
+def read_annotations(path: str | os.PathLike) -> list[dict]:
+    """The expert annotation sheet, checked: one dict per row with ``video_id`` (str),
+    ``calyx_id`` (int, the sheet's ``calyx_label``), ``visited`` (bool, from 0/1, true/false or
+    yes/no), ``calyx_name`` and ``intent`` (str or None).
+
+    Raises
+    ------
+    ValueError
+        Naming the sheet (and line) when a column is missing, a label is not an integer, or
+        ``visited`` is not a yes/no value.
+    """
+    rows = read_sheet(path)
+    if not rows:
+        return []
+    need = {"video_id", "calyx_label", "visited"}
+    if not need <= set(rows[0]):
+        raise ValueError(f"{path}: the annotation sheet needs the columns "
+                         f"{', '.join(sorted(need))}; it has {', '.join(rows[0])}")
+    out = []
+    for line, r in enumerate(rows, start=2):
+        try:
+            calyx = int(r["calyx_label"])
+        except ValueError:
+            raise ValueError(f"{path}, line {line}: calyx_label {r['calyx_label']!r} is not an "
+                             f"integer label") from None
+        flag = str(r["visited"]).strip().lower()
+        if flag not in _TRUE + _FALSE:
+            raise ValueError(f"{path}, line {line}: visited must be 0 or 1, got {r['visited']!r}")
+        out.append({"video_id": r["video_id"], "calyx_id": calyx, "visited": flag in _TRUE,
+                    "calyx_name": r.get("calyx_name") or None, "intent": r.get("intent") or None})
+    return out

@@ -25,7 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_json, merge_conf, read_sheet
+from .io import atomic_write_json, merge_conf
+from .sheets import read_annotations
 from .visitation import classify
 
 __all__ = ["DEFAULT_CONF", "annotated_scores", "cross_validate", "main", "stratified_folds"]
@@ -149,22 +150,21 @@ def annotated_scores(tables: dict, annotations: str | os.PathLike):
     -------
     scores (n,) float, dwell (n,) float, truth (n,) bool
     """
-    rows = read_sheet(annotations)
+    rows = read_annotations(annotations)
     scores, dwell, truth = [], [], []
     for video, table in tables.items():
         by_calyx = {int(c): (s, d) for c, s, d in zip(table["calyx_id"].to_pylist(),
                                                       table["score"].to_pylist(),
                                                       table["dwell_s"].to_pylist())}
         for r in rows:
-            if r.get("video_id") != video:
+            if r["video_id"] != video:
                 continue
-            c = int(r["calyx_label"])
-            if c not in by_calyx:
-                raise ValueError(f"{annotations}: {video} calyx {c} is not a calyx of the "
-                                 f"phantom's CT mesh")
-            scores.append(by_calyx[c][0])
-            dwell.append(by_calyx[c][1])
-            truth.append(str(r["visited"]).strip().lower() in ("1", "true", "yes"))
+            if r["calyx_id"] not in by_calyx:
+                raise ValueError(f"{annotations}: {video} calyx {r['calyx_id']} is not a calyx of "
+                                 f"the phantom's CT mesh")
+            scores.append(by_calyx[r["calyx_id"]][0])
+            dwell.append(by_calyx[r["calyx_id"]][1])
+            truth.append(r["visited"])
     return np.asarray(scores, float), np.asarray(dwell, float), np.asarray(truth, bool)
 
 

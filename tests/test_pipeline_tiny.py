@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from test_cohort import rows_of
 
 from calyxcheck.synth.cohort import synthesize
 
@@ -90,33 +91,21 @@ def test_qa_pictures_are_written(run):
 QUERIES = ("phantom-A_expert", "phantom-A_trainee-1")
 
 
-def _db_rows(db: Path, sql: str) -> list[dict]:
-    import duckdb
-
-    con = duckdb.connect(str(db), read_only=True)
-    try:
-        cur = con.execute(sql)
-        cols = [d[0] for d in cur.description]
-        return [dict(zip(cols, r)) for r in cur.fetchall()]
-    finally:
-        con.close()
-
-
 def test_cohort_database_agrees_with_annotations(run):
     db = run / "cohort.duckdb"
-    names = {r["table_name"] for r in _db_rows(db, "SELECT table_name FROM information_schema.tables")}
+    names = {r["table_name"] for r in rows_of(db, "SELECT table_name FROM information_schema.tables")}
     assert {"videos", "calyces", "visitation", "annotations", "trajectory", "missed_calyces",
             "commonly_missed", "trainee_progress", "exploration_metrics"} <= names, names
-    cls = _db_rows(db, "SELECT * FROM classification")
+    cls = rows_of(db, "SELECT * FROM classification")
     # where the pipeline classified a calyx correctly, commonly_missed counts it as the
     # annotation says: times_missed per calyx = annotated misses among the correct rows
-    common = {r["calyx_id"]: r for r in _db_rows(db, "SELECT * FROM commonly_missed")}
+    common = {r["calyx_id"]: r for r in rows_of(db, "SELECT * FROM commonly_missed")}
     for calyx, row in common.items():
         rows = [c for c in cls if c["calyx_id"] == calyx]
         if all(c["correct"] for c in rows):
             assert row["times_missed"] == sum(not c["annotated_visited"] for c in rows), (row, rows)
         assert row["n_videos"] == len(QUERIES)
-    metrics = {r["video_id"]: r for r in _db_rows(db, "SELECT * FROM exploration_metrics")}
+    metrics = {r["video_id"]: r for r in rows_of(db, "SELECT * FROM exploration_metrics")}
     assert set(metrics) == set(QUERIES)
     for video, m in metrics.items():
         ev = _json(run / "evaluation" / f"{video}.json")

@@ -221,10 +221,7 @@ def video_em_track(wildcards):
 
 def video_gt_poses(wildcards):
     """Synthetic ground-truth poses of one video, or none."""
-    if not GROUND_TRUTH_DIR:
-        return []
-    p = Path(GROUND_TRUTH_DIR) / "poses" / f"{wildcards.video}.parquet"
-    return str(p) if p.is_file() else []
+    return gt_poses_of(wildcards.video) or []
 
 
 def annotations_file(wildcards=None):
@@ -305,13 +302,11 @@ def query_phantoms():
 def has_ground_truth():
     """Whether an evaluation summary can say anything: annotations, EM tracks or synthetic
     ground-truth poses of the query videos."""
-    return bool(annotated_videos() or any(em_track_of(v) for v in query_videos())
-                or (GROUND_TRUTH_DIR and any(
-                    (Path(GROUND_TRUTH_DIR) / "poses" / f"{v}.parquet").is_file()
-                    for v in query_videos())))
+    return bool(annotated_videos() or any(em_track_of(v) or gt_poses_of(v) for v in query_videos()))
 
 
 def gt_poses_of(video):
+    """Synthetic ground-truth poses of one video (config ground_truth/poses/), or None."""
     if not GROUND_TRUTH_DIR:
         return None
     p = Path(GROUND_TRUTH_DIR) / "poses" / f"{video}.parquet"
