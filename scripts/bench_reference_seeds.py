@@ -1,0 +1,100 @@
+"""Automatic registration on real SfM over several synthetic cohorts (issue 3; not CI).
+
+For each seed, a synthetic cohort is generated and the workflow's stage 1 runs on it
+(frames, calibration, mesh, reference SfM, automatic CT registration, accuracy:
+``snakemake reference``). The registration counts as a success when the registered
+reference cameras are within ``--max-error-mm`` of their ground truth (mean, CT frame, no
+fitting). Prints one line per seed and the success count; with ``--json`` also writes them.
+
+    .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo]
+
+A seed's folders are kept (``OUT/seed-N/data``, ``OUT/seed-N/results``) and a finished seed is
+not recomputed, so the script can be stopped and restarted. The demo preset takes ~40 min per
+seed on two cores, the tiny preset ~15 min.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out += list(range(int(a), int(b or a) + 1))
+    return out
+
+
+def run_seed(out: Path, seed: int, preset: str, cores: int) -> list[dict]:
+    """Stage 1 of one synthetic cohort; one dict per phantom (its accuracy.json + timing)."""
+    root = out / f"seed-{seed}"
+    data, results = root / "data", root / "results"
+    if not (data / "config.yaml").is_file():
+        subprocess.run([str(BIN / "calyxcheck"), "synth", "--preset", preset, "--seed", str(seed),
+                        "--out", str(data), "--results", str(results)], check=True)
+    t0 = time.perf_counter()
+    proc = subprocess.run([str(BIN / "snakemake"), "reference", "--snakefile",
+                           str(REPO / "Snakefile"), "-d", str(root / "work"), "--cores", str(cores),
+                           "--keep-going", "--configfile", str(data / "config.yaml")],
+                          capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    rows = []
+    for acc in sorted((results / "reference").glob("*/accuracy.json")):
+        rows.append({"seed": seed, "phantom": acc.parent.name, "wall_s": wall,
+                     **json.loads(acc.read_text())})
+    if proc.returncode != 0:
+        failed = sorted(p.parent.name for p in (results / "reference").glob("*/ct_mesh.ply")
+                        if not (p.parent / "accuracy.json").is_file())
+        for phantom in failed:
+            logs = sorted((results / "logs").glob(f"*/{phantom}.log"))
+            last = [line for p in logs for line in p.read_text().splitlines()
+                    if "failed" in line or "Error" in line][-1:] or ["see the logs"]
+            rows.append({"seed": seed, "phantom": phantom, "wall_s": wall, "error": last[0]})
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, required=True, help="folder for the cohorts and results")
+    ap.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 1,4,7")
+    ap.add_argument("--preset", default="demo", choices=["tiny", "demo", "paper"])
+    ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--max-error-mm", type=float, default=2.0)
+    ap.add_argument("--json", type=Path, help="write every row here too")
+    args = ap.parse_args()
+
+    rows = []
+    print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
+          f"{'gt mean':>8} {'wall s':>7}  result")
+    for seed in _seeds(args.seeds):
+        for r in run_seed(args.out, seed, args.preset, args.cores):
+            rows.append(r)
+            if "error" in r:
+                print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} "
+                      f"{r['wall_s']:>7.0f}  FAILED: {r['error']}", flush=True)
+                continue
+            ok = r.get("gt_pose_error_mean_mm", float("inf")) <= args.max_error_mm
+            r["success"] = ok
+            print(f"{seed:>4} {r['phantom']:<12} {r['registered_fraction']:>8.3f} "
+                  f"{r['chamfer_mean_mm']:>8.3f} {r['hausdorff99_mm']:>7.2f} "
+                  f"{r.get('gt_pose_error_mean_mm', float('nan')):>8.3f} {r['wall_s']:>7.0f}  "
+                  f"{'ok' if ok else 'FAILED'}", flush=True)
+    n_ok = sum(bool(r.get("success")) for r in rows)
+    print(f"automatic registration within {args.max_error_mm} mm: {n_ok} of {len(rows)} "
+          f"reference models")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0 if rows and n_ok == len(rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
