@@ -57,7 +57,7 @@ LONG_FRAMES, SCALE = 900, 3
 FRAMES = Path("results") / "frames" / LONG_VIDEO
 LONG_OUTPUTS = (FRAMES / "images", FRAMES / "mask.png", FRAMES / "frames.parquet")
 TMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<hex>[0-9a-f]{12})\.tmp(?P<suffix>.*)$")
-WAIT_S = 60
+WAIT_S = 300  # polls return as soon as the state is reached; the bound only matters on a loaded machine
 
 # Loaded by every Python process of run B that has this folder on its PYTHONPATH: the job's
 # os.replace of the tmp file onto the named destination announces itself and waits.
