@@ -59,10 +59,25 @@ LONG_OUTPUTS = (FRAMES / "images", FRAMES / "mask.png", FRAMES / "frames.parquet
 TMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<hex>[0-9a-f]{12})\.tmp(?P<suffix>.*)$")
 WAIT_S = 300  # polls return as soon as the state is reached; the bound only matters on a loaded machine
 
-# Loaded by every Python process of run B that has this folder on its PYTHONPATH: the job's
-# os.replace of the tmp file onto the named destination announces itself and waits.
+# Loaded by every Python process of a run that has this folder on its PYTHONPATH. Run B: the
+# job's os.replace of the tmp file onto the named destination announces itself and waits.
+# Runs A and C: every frame image write takes a little longer, so that the job is reliably
+# caught mid-way (unslowed, the 900 images take half a second, and a poller on a loaded
+# machine saw them only once the job was done).
 SITECUSTOMIZE = '''
 import os
+_slow = os.environ.get("CALYXCHECK_TEST_SLOW_IMWRITE_S")
+if _slow:
+    import time
+
+    import cv2
+    _imwrite = cv2.imwrite
+
+    def imwrite(*args, **kwargs):
+        time.sleep(float(_slow))
+        return _imwrite(*args, **kwargs)
+
+    cv2.imwrite = imwrite
 _target = os.environ.get("CALYXCHECK_TEST_HOLD_REPLACE")
 if _target:
     import time
@@ -237,8 +252,10 @@ def chain(template, tmp_path_factory):
     marker = logs / "held.txt"
     runs = {}
     # A: Ctrl-C while the long job writes images
+    slow = {"PYTHONPATH": os.pathsep.join(filter(None, [str(hook), os.environ.get("PYTHONPATH")])),
+            "CALYXCHECK_TEST_SLOW_IMWRITE_S": "0.01"}
     runs["A"] = interrupted_run(root, logs / "A.log", _long_job_mid_way(root), "the q1 frames job",
-                                lambda pgid: os.killpg(pgid, signal.SIGINT))
+                                lambda pgid: os.killpg(pgid, signal.SIGINT), env=slow)
     # B: SIGTERM to the group while the frame table waits, written, under its temporary name
     runs["B"] = interrupted_run(
         root, logs / "B.log", marker.exists, "the q1 frame table's rename",
@@ -249,7 +266,7 @@ def chain(template, tmp_path_factory):
     runs["B"]["held_tmp"] = Path(marker.read_text())
     # C: SIGTERM to Snakemake alone while the long job runs
     runs["C"] = interrupted_run(root, logs / "C.log", _long_job_mid_way(root), "the q1 frames job",
-                                lambda pgid: os.kill(pgid, signal.SIGTERM))
+                                lambda pgid: os.kill(pgid, signal.SIGTERM), env=slow)
     # D: to the end
     proc = snakemake(root, "--cores", "1", "--rerun-incomplete")
     runs["D"] = {"rc": proc.returncode, "log": output(proc), **state(root),
