@@ -198,9 +198,10 @@ def test_auto_threshold_is_learned_from_the_annotations(run):
     override = root / "auto.yaml"
     override.write_text("visitation: {vs_thd: auto}\n")
     proc = subprocess.run(
-        [str(SNAKEMAKE), "--snakefile", str(REPO / "Snakefile"), "-d", str(root / "work"),
-         "--cores", "1", "--configfile", str(root / "data" / "config.yaml"), str(override),
-         str(run / "thresholds.json")],
+        # the target before --configfile, which takes every value after it
+        [str(SNAKEMAKE), str(run / "thresholds.json"), "--snakefile", str(REPO / "Snakefile"),
+         "-d", str(root / "work"), "--cores", "1",
+         "--configfile", str(root / "data" / "config.yaml"), str(override)],
         capture_output=True, text=True, timeout=600, check=False)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
     t = _json(run / "thresholds.json")
