@@ -748,8 +748,11 @@ _MIME = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
 
 
 def _is_rate(column: str) -> bool:
+    """A proportion shown as a percentage (the same rule as the terminal tables of
+    :func:`calyxcheck.cohort.format_rows`): ``miss_rate``, ``share_visited``,
+    ``localized_fraction``."""
     c = column.lower()
-    return c.endswith(("rate", "share"))
+    return c.endswith(("rate", "share", "fraction")) or c.startswith("share")
 
 
 def _format_cell(column: str, value) -> tuple[str, str]:
