@@ -137,6 +137,13 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
+def _default_sigint() -> None:
+    """In the child before exec: Ctrl-C does what it does in a terminal. A test suite started in
+    the background (`make test &`, a CI runner) inherits SIGINT *ignored*, and Snakemake and
+    its jobs would then never see the Ctrl-C of run A."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupted_run(root: Path, log: Path, ready, ready_what: str, send, env=None) -> dict:
     """Start Snakemake, wait for ``ready()``, call ``send(pid)``, wait for the exit.
 
@@ -146,7 +153,7 @@ def interrupted_run(root: Path, log: Path, ready, ready_what: str, send, env=Non
     with log.open("w") as fh:
         proc = subprocess.Popen(command(root, "--cores", "1", "--rerun-incomplete"), stdout=fh,
                                 stderr=subprocess.STDOUT, start_new_session=True,
-                                env={**os.environ, **(env or {})})
+                                preexec_fn=_default_sigint, env={**os.environ, **(env or {})})
     pgid = proc.pid
     try:
         _until(ready, ready_what, proc)
