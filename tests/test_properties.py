@@ -320,6 +320,16 @@ def _with(path: tuple[str, ...], value) -> dict:
     return config
 
 
+def _with_block(block: tuple[str, ...], values: dict) -> tuple[dict, dict]:
+    """The minimal config with ``values`` set in the block at ``block``; and that block."""
+    config = _base_config()
+    node = config
+    for key in block:
+        node = node.setdefault(key, {})
+    node.update(values)
+    return config, node
+
+
 def _leaf(sub: dict):
     """A strategy of valid values of a scalar schema, or None for the others."""
     if "enum" in sub:
@@ -456,15 +466,8 @@ def block_values(draw):
 @given(block_values())
 def test_generated_valid_values_are_accepted_and_the_rest_defaulted(bv):
     block, values = bv
-    config = _base_config()
-    node = config
-    for key in block:
-        node = node.setdefault(key, {})
-    node.update(values)
-    assert _valid(config), (block, values)
-    node = config
-    for key in block:
-        node = node[key]
+    config, node = _with_block(block, values)
+    assert _valid(config), (block, values)      # fills the defaults into ``node`` in place
     preset = _base_config()
     for key in block:
         preset = preset.get(key, {})
@@ -485,11 +488,7 @@ def test_snakemake_validate_agrees(bv, break_it):
     from snakemake.utils import validate
 
     block, values = bv
-    config = _base_config()
-    node = config
-    for key in block:
-        node = node.setdefault(key, {})
-    node.update(values)
+    config, node = _with_block(block, values)
     if break_it:
         node["no_such_key"] = 1
     ours = copy.deepcopy(config)
