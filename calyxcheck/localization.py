@@ -40,12 +40,14 @@ COLMAP's +0.5 offset is added only where pycolmap is called.
 
 from __future__ import annotations
 
+import collections
 import itertools
 import json
 import logging
 import math
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -476,6 +478,49 @@ class _FrameResult:
     n_inliers: int = 0
 
 
+@dataclass
+class _Extracted:
+    """Step 1's output for one frame: the features, their descriptors after the uint8 round
+    trip (n, d) float32, and the seconds it took."""
+
+    features: Features
+    descriptors: np.ndarray
+    seconds: float
+
+
+def _prefetch(items: Iterable, fn: Callable, workers: int, depth: int = 6):
+    """Yield ``(item, fn(item[2]))`` for ``item`` in ``items``, in order, with ``fn`` run by
+    ``workers`` threads up to ``depth`` items ahead (and skipped when ``item[2]`` is None).
+
+    OpenCV's SIFT and NumPy's BLAS products release the GIL, so the features of the next
+    frames are extracted on the other cores while the calling thread matches the current one.
+    ``items`` is advanced in the calling thread; an exception in ``fn`` is raised here, at its
+    item.
+    """
+    pending: collections.deque = collections.deque()
+    it = iter(items)
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="localize-features")
+
+    def top_up() -> None:
+        while len(pending) < depth:
+            item = next(it, _END)
+            if item is _END:
+                return
+            pending.append((item, None if item[2] is None else pool.submit(fn, item[2])))
+
+    try:
+        top_up()
+        while pending:
+            item, fut = pending.popleft()
+            top_up()
+            yield item, None if fut is None else fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+_END = object()
+
+
 class _Localizer:
     """Per-frame steps 1-4 against one index (stateless between frames except the timers)."""
 
@@ -500,16 +545,23 @@ class _Localizer:
         self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s"), 0.0)
         self.n_candidates = self.n_survivors = 0
 
-    def __call__(self, grey: np.ndarray, prior_centre: np.ndarray | None) -> _FrameResult:
-        conf, index = self.conf, self.index
+    def extract(self, grey: np.ndarray) -> _Extracted:
+        """Step 1 alone (thread-safe: no state is touched), so it can run ahead of the rest."""
         t0 = time.perf_counter()
         if grey.ndim == 3:
             grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
         q = self.extractor(grey, self.mask)
         # the same uint8 round trip as the reference's descriptors, so both sides match alike
         qdesc = descriptors_from_uint8(descriptors_to_uint8(q.descriptors))
+        return _Extracted(q, qdesc, time.perf_counter() - t0)
+
+    def __call__(self, grey: np.ndarray | _Extracted, prior_centre: np.ndarray | None) -> _FrameResult:
+        """Steps 1-4 of one frame: ``grey`` (h, w) uint8, or its :meth:`extract` result."""
+        conf, index = self.conf, self.index
+        ex = grey if isinstance(grey, _Extracted) else self.extract(grey)
+        q, qdesc = ex.features, ex.descriptors
+        self.timings["features_s"] += ex.seconds
         t1 = time.perf_counter()
-        self.timings["features_s"] += t1 - t0
         if len(q) < conf["min_features"]:
             return _FrameResult("too_few_features")
 
@@ -537,7 +589,7 @@ class _Localizer:
             if q_norm is None:
                 q_norm = normalized_keypoints(self.camera, q.keypoints)
             if i not in self._ref_normalized:
-                self._ref_normalized[i] = normalized_keypoints(self.camera, index.keypoints[i])
+                self._ref_normalized[i] = normalized_keypoints(index.camera, index.keypoints[i])
             inl, _, _, _ = verify_pair(q.keypoints, index.keypoints[i], m, self.camera,
                                        float(conf["ransac_px"]),
                                        normalized=(q_norm, self._ref_normalized[i]),
@@ -606,7 +658,8 @@ def _dedupe(q_idx: np.ndarray, p_ids: np.ndarray, weight: np.ndarray) -> tuple[n
 # ---------------------------------------------------------------------- the video
 def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.ndarray | None]],
                    camera: Camera, mask: np.ndarray | None, conf: dict | None = None,
-                   inside: InsideFn | None = None, n_frames: int | None = None) -> pa.Table:
+                   inside: InsideFn | None = None, n_frames: int | None = None,
+                   workers: int = 1) -> pa.Table:
     """Localize every frame of one query video against a reference.
 
     Parameters
@@ -629,6 +682,10 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
         :meth:`calyxcheck.visibility.MeshIndex.inside`); None: no outside-mesh filter.
     n_frames : int, optional
         Number of frames, for progress logging (taken from ``len(frames)`` when it has one).
+    workers : int
+        2 or more: the local features of the next frames are extracted by this many threads
+        while this one matches; the poses are the same either way, since extraction depends
+        on the frame alone.
 
     Returns
     -------
@@ -639,9 +696,10 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     conf = make_conf(conf)
     if (camera.width, camera.height) != (index.camera.width, index.camera.height) or \
             abs(camera.fx / index.camera.fx - 1) > 0.01:
-        log.warning("query camera %dx%d f=%.1f differs from the reference's %dx%d f=%.1f; the "
-                    "essential-matrix filter assumes one camera", camera.width, camera.height,
-                    camera.fx, index.camera.width, index.camera.height, index.camera.fx)
+        # handled: each side's keypoints are undistorted and normalized with its own camera
+        log.info("query camera %dx%d f=%.1f differs from the reference's %dx%d f=%.1f",
+                 camera.width, camera.height, camera.fx, index.camera.width, index.camera.height,
+                 index.camera.fx)
     if n_frames is None and hasattr(frames, "__len__"):
         n_frames = len(frames)
     loc = _Localizer(index, camera, mask, conf)
@@ -650,11 +708,13 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     t_start = time.perf_counter()
     every = max(1, (n_frames or 1000) // 10)
     k = 0
-    for k, (frame, t_s, grey) in enumerate(frames, start=1):
+    stream = _prefetch(frames, lambda g: loc.extract(np.asarray(g)), workers) if workers >= 2 else \
+        ((item, None) for item in frames)
+    for k, ((frame, t_s, grey), extracted) in enumerate(stream, start=1):
         if grey is None:
             res = _FrameResult("blurred")
         else:
-            res = loc(np.asarray(grey), last_c)
+            res = loc(extracted if extracted is not None else np.asarray(grey), last_c)
         if res.reason is None:
             c = camera_center(res.R, res.t)
             if outside_mesh(c, inside)[0]:
@@ -862,13 +922,15 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
     out : the poses parquet to write (atomically).
     conf : overrides of :data:`DEFAULT_CONF`.
     mesh : the CT mesh PLY, or an ``inside`` callable, for the outside-mesh filter; None: none.
-    threads : OpenCV threads.
+    threads : cores for this video. 2 or more: the features of the next frames are extracted by
+        that many threads while the current one is matched (OpenCV then runs single-threaded in
+        each, which measured faster than OpenCV's own threads).
 
     Returns the summary stored in the parquet's metadata (``localization`` key).
     """
     from .reconstruction import ReconstructionError, feature_mask
 
-    cv2.setNumThreads(int(threads))
+    cv2.setNumThreads(1 if threads >= 2 else int(threads))
     conf = make_conf(conf)
     t0 = time.perf_counter()
     frames_dir = Path(frames_dir)
@@ -903,7 +965,8 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
 
     log.info("%s: %d frames, %d below the sharpness cut %.1f", frames_dir, len(frames),
              int((sharp < cut).sum()), cut)
-    poses = localize_video(index, source(), camera, mask, conf, inside=inside, n_frames=len(frames))
+    poses = localize_video(index, source(), camera, mask, conf, inside=inside, n_frames=len(frames),
+                           workers=threads)
     if conf["max_gap_s"] > 0:
         poses = bridge_gaps(poses, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
                             inside=inside)

@@ -275,6 +275,29 @@ def test_query_video_is_localized_within_tolerance(query_run):
     assert not table["interpolated"].to_numpy().any()
 
 
+def test_threaded_feature_extraction_gives_the_same_poses(world, index, reference, query_run):
+    """workers=2 extracts features ahead in threads; extraction depends on the frame alone, so
+    every row is identical to the single-threaded run (pose to the last bit)."""
+    ph, scene, _, expert = world
+    _, mask = reference
+    frames = []
+    for k, i in enumerate(QUERY_FRAMES):
+        src = JUMP_FRAME if k == JUMP_AT else i
+        frames.append((i, i / FPS, cv2.cvtColor(_render(scene, expert, src, 1000), cv2.COLOR_BGR2GRAY)))
+    frames[1] = (frames[1][0], frames[1][1], None)     # a blurred frame goes through untouched
+    single = localize_video(index, frames, CAM, mask, {}, inside=ph.inside, workers=1)
+    threaded = localize_video(index, frames, CAM, mask, {}, inside=ph.inside, workers=2)
+    a, b = single.to_pandas(), threaded.to_pandas()
+    assert a.equals(b), (a.compare(b) if a.shape == b.shape else (a.shape, b.shape))   # NaN == NaN here
+    assert threaded["reason"][1].as_py() == "blurred"
+
+    def broken():
+        yield from frames[:3]
+        yield (frames[3][0], frames[3][1], np.array("not an image"))
+    with pytest.raises(cv2.error):  # the worker thread's error reaches the caller
+        localize_video(index, broken(), CAM, mask, {}, inside=ph.inside, workers=2)
+
+
 def test_injected_jump_is_rejected_as_too_fast(query_run, world):
     table, expert = query_run
     row = table.slice(JUMP_AT, 1).to_pylist()[0]

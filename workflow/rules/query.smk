@@ -24,7 +24,8 @@ rule localize:
         f"{RESULTS}/benchmarks/localize/{{video}}.tsv"
     params:
         conf=config["localize"],
-    threads: 1
+    # two cores: features of the next frames are extracted while the current one is matched
+    threads: 2
     resources:
         mem_mb=3000,
         runtime=60,
