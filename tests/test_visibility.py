@@ -209,6 +209,40 @@ def test_a_camera_looking_out_of_the_lumen_sees_nothing(world, index):
     assert len(seen_vertices(index, camera, R, t, max_view_depth_mm=1e3)) == 0
 
 
+def test_a_camera_looking_into_a_calyx_marks_it_and_not_the_calyx_behind_it(world, index):
+    """Issue 4's two-calyx check, for every minor calyx of the phantom: a camera in the
+    infundibulum, 2 mm short of the cup and looking along the cup's axis, sees a large share
+    (>= 25 %) of that calyx, that calyx takes the most seen vertices, and the calyx most
+    directly behind the camera gets none."""
+    from calyxcheck.camera import look_at
+
+    camera, mask = world["camera"], world["mask"]
+    cups = {c.label: c.cup for c in world["ph"].anatomy.calyces}
+    ids = index.calyx_ids.tolist()
+    checked = 0
+    for label, cup in cups.items():
+        eye = cup.center - cup.axis * (cup.radius + 2.0)
+        if not index.inside(eye[None])[0]:
+            continue
+        R, t = look_at(eye, cup.axis, np.array([0.0, 0.0, 1.0]))
+        seen = seen_vertices(index, camera, R, t, mask)
+        per = {c: int((index.vertex_labels[seen] == c).sum()) for c in ids}
+        n_label = int(index.calyx_n_vertices[ids.index(label)])
+        assert per[label] >= 0.25 * n_label, (label, per[label], n_label)
+        assert per[label] == max(per.values()), (label, per)
+        # behind: the other calyx whose cup lies most nearly along -axis from the eye
+        cos = {o: float(np.dot(_unit(c.center - eye), cup.axis)) for o, c in cups.items() if o != label}
+        behind = min(cos, key=cos.get)
+        assert cos[behind] < -0.5            # it really is behind the camera
+        assert per[behind] == 0, (label, behind, per)
+        checked += 1
+    assert checked >= 3
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
 # ----------------------------------------------------------------------------- the table
 def test_visibility_table_follows_the_contract(world, index, run_main):
     _, out = run_main
