@@ -1,0 +1,171 @@
+"""Stage-2 benchmark: localize + visibility + visitation of query videos, per step, with accuracy.
+
+Runs the library functions of the three stages on query videos of a finished run (frames and
+reference already there; nothing under ``results/`` is written) and prints, per video and
+pooled: frames, ms per frame of each step, seconds per 1000 frames, frames per second, the
+localized fraction and, with ``--ground-truth``, the camera-centre error against the synthetic
+truth. ``--width 320`` upscales the query frames (bicubic) and the calibration to 320 px before
+anything runs, to time the issue's 320 px case against a 256 px demo reference; the accuracy of
+an upscaled run is not that of native 320 px frames. Not for CI: machines here are shared, so
+quote medians of repeats and compare ratios on the same machine.
+
+    .venv/bin/python scripts/bench_stage2.py results/demo --ground-truth data/demo/ground_truth \\
+        --videos phantom-B_expert,phantom-A_trainee-2 --threads 2 --width 320 --repeat 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2  # before pycolmap (see environment-notes.md)
+import numpy as np
+import pyarrow.parquet as pq
+
+from calyxcheck.camera import Camera
+from calyxcheck.evaluation import ground_truth_errors
+from calyxcheck.localization import (
+    ReferenceIndex,
+    bridge_gaps,
+    localize_video,
+    make_conf,
+    mesh_inside,
+)
+from calyxcheck.visibility import MeshIndex, visibility_table
+from calyxcheck.visitation import visitation_table
+
+
+def _phantom(video: str) -> str:
+    return video.split("_", 1)[0]
+
+
+def _frames(frames_dir: Path, width: int | None, cut_rel: float):
+    """(list of (frame, t_s, grey or None), mask (h, w) uint8 before erosion)."""
+    table = pq.read_table(frames_dir / "frames.parquet")
+    mask = cv2.imread(str(frames_dir / "mask.png"), cv2.IMREAD_GRAYSCALE)
+    h0, w0 = mask.shape
+    size = None if width is None or width == w0 else (int(width), round(width * h0 / w0))
+    if size is not None:
+        mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+    sharp = table["sharpness"].to_numpy().astype(float)
+    cut = cut_rel * float(np.median(sharp)) if len(sharp) else 0.0
+    out = []
+    for f, t_s, name, s in zip(table["frame"].to_numpy(), table["t_s"].to_numpy(),
+                               table["file"].to_pylist(), sharp):
+        if s < cut:
+            out.append((int(f), float(t_s), None))
+            continue
+        grey = cv2.imread(str(frames_dir / "images" / name), cv2.IMREAD_GRAYSCALE)
+        if size is not None:
+            grey = cv2.resize(grey, size, interpolation=cv2.INTER_CUBIC)
+        out.append((int(f), float(t_s), grey))
+    return out, mask
+
+
+def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: int,
+              width: int | None, gt_dir: Path | None, cache: dict) -> dict:
+    ref = results / "reference" / _phantom(video)
+    if ref not in cache:
+        cache[ref] = (ReferenceIndex.from_dir(ref, conf),
+                      MeshIndex(ref / "ct_mesh.ply", ref / "vertex_labels.parquet", ref / "calyces.parquet"),
+                      mesh_inside(ref / "ct_mesh.ply"),
+                      pq.read_table(ref / "calyces.parquet"))
+    index, mesh, inside, calyces = cache[ref]
+    frames, raw_mask = _frames(results / "frames" / video, width, conf["min_sharpness_rel"])
+    h, w = raw_mask.shape
+    camera = Camera.load(intrinsics)
+    if (camera.width, camera.height) != (w, h):
+        camera = camera.scaled(w, h)
+    erode = np.ones((9, 9), np.uint8)  # reconstruction.feature_mask's 4 px erosion
+    feat_mask = cv2.erode((raw_mask > 127).astype(np.uint8) * 255, erode)
+
+    cv2.setNumThreads(1 if threads >= 2 else threads)
+    t0 = time.perf_counter()
+    poses = localize_video(index, frames, camera, feat_mask, conf, inside=inside, workers=threads)
+    if conf["max_gap_s"] > 0:
+        poses = bridge_gaps(poses, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
+                            inside=inside)
+    t1 = time.perf_counter()
+    vis = visibility_table(mesh, camera, raw_mask > 127, poses, None)
+    t2 = time.perf_counter()
+    visitation_table(vis, poses, calyces, video, None)
+    t3 = time.perf_counter()
+    n = poses.num_rows
+    meta = json.loads(poses.schema.metadata[b"localization"])
+    out = {"video": video, "width": w, "frames": n,
+           "localize_ms": 1000 * (t1 - t0) / n, "visibility_ms": 1000 * (t2 - t1) / n,
+           "visitation_ms": 1000 * (t3 - t2) / n,
+           "features_ms": 1000 * meta["timings_s"]["features_s"] / n,
+           "localized": float(np.mean(poses["localized"].to_numpy()))}
+    if gt_dir is not None and (gt_dir / "poses" / f"{video}.parquet").is_file():
+        err = ground_truth_errors(poses, gt_dir / "poses" / f"{video}.parquet")
+        out.update(err_mean=float(err.mean()), err_median=float(np.median(err)),
+                   err_p90=float(np.percentile(err, 90)), err_max=float(err.max()),
+                   n_gross=int((err > 10).sum()))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("results", type=Path, help="results folder of a finished run (frames/, reference/)")
+    ap.add_argument("--videos", default=None, help="comma-separated query videos (default: all with poses)")
+    ap.add_argument("--intrinsics", type=Path, default=None,
+                    help="intrinsics JSON (default: the only one under RESULTS/calibration/)")
+    ap.add_argument("--ground-truth", type=Path, default=None, help="synthetic ground-truth folder")
+    ap.add_argument("--conf", default=None, help="JSON object of localize overrides")
+    ap.add_argument("--threads", type=int, default=2, help="cores for one video (the rule's threads)")
+    ap.add_argument("--width", type=int, default=None, help="upscale query frames to this width (px)")
+    ap.add_argument("--repeat", type=int, default=1, help="repeats; medians are printed")
+    args = ap.parse_args(argv)
+
+    results = args.results
+    if args.videos:
+        videos = args.videos.split(",")
+    else:
+        videos = sorted(p.stem for p in (results / "poses").glob("*.parquet") if not p.name.startswith("."))
+    intr = args.intrinsics or next(iter(sorted((results / "calibration").glob("*/intrinsics.json"))), None)
+    if intr is None:
+        print(f"{results}/calibration: no intrinsics.json; pass --intrinsics", file=sys.stderr)
+        return 1
+    conf = make_conf(json.loads(args.conf) if args.conf else None)
+    cache: dict = {}
+    rows: dict[str, list[dict]] = {v: [] for v in videos}
+    for r in range(args.repeat):
+        for v in videos:
+            rows[v].append(run_video(results, v, intr, conf, args.threads, args.width,
+                                     args.ground_truth, cache))
+            print(f"# repeat {r + 1}/{args.repeat} {v}: {rows[v][-1]['localize_ms']:.1f} ms/frame "
+                  "localize", file=sys.stderr)
+
+    keys = ("features_ms", "localize_ms", "visibility_ms", "visitation_ms")
+    print(f"threads {args.threads}, width {args.width or 'native'}, {args.repeat} repeat(s), medians")
+    print(f"{'video':<22}{'px':>5}{'frames':>7}{'feat ms':>8}{'loc ms':>8}{'vis ms':>8}{'vst ms':>8}"
+          f"{'s/1000':>8}{'fps':>7}{'loc %':>7}{'err mean':>9}{'median':>8}{'p90':>7}{'max':>7}{'>10mm':>6}")
+    tot_frames, tot = 0, dict.fromkeys(keys, 0.0)
+    for v in videos:
+        med = {k: statistics.median(x[k] for x in rows[v]) for k in keys}
+        first = rows[v][0]
+        per = med["localize_ms"] + med["visibility_ms"] + med["visitation_ms"]
+        tot_frames += first["frames"]
+        for k in keys:
+            tot[k] += med[k] * first["frames"]
+        acc = (f"{first['err_mean']:>9.2f}{first['err_median']:>8.2f}{first['err_p90']:>7.2f}"
+               f"{first['err_max']:>7.2f}{first['n_gross']:>6d}") if "err_mean" in first else ""
+        print(f"{v:<22}{first['width']:>5}{first['frames']:>7}{med['features_ms']:>8.1f}"
+              f"{med['localize_ms']:>8.1f}{med['visibility_ms']:>8.1f}{med['visitation_ms']:>8.2f}"
+              f"{per:>8.1f}{1000 / per:>7.1f}{100 * first['localized']:>7.1f}{acc}")
+    per = sum(tot[k] for k in keys[1:]) / max(tot_frames, 1)
+    print(f"{'pooled':<22}{'':>5}{tot_frames:>7}{tot['features_ms'] / tot_frames:>8.1f}"
+          f"{tot['localize_ms'] / tot_frames:>8.1f}{tot['visibility_ms'] / tot_frames:>8.1f}"
+          f"{tot['visitation_ms'] / tot_frames:>8.2f}{per:>8.1f}{1000 / per:>7.1f}")
+    print("(s/1000: stage-2 seconds per 1000 frames = the sum of the three steps' ms per frame; "
+          "feat ms is inside loc ms, and runs in a second thread when threads >= 2)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
