@@ -60,10 +60,10 @@ from scipy.spatial.transform import Rotation, Slerp
 from .camera import Camera, camera_center, pose_to_qt, qt_to_pose
 from .features import (
     Features,
-    descriptors_from_uint8,
-    descriptors_to_uint8,
+    decode_descriptors,
+    encode_descriptors,
     make_extractor,
-    match,
+    make_matcher,
     normalized_keypoints,
     verify_pair,
 )
@@ -201,7 +201,7 @@ class ReferenceIndex:
     keypoints : list of (m_i, 2) float32
         Keypoints, OpenCV pixel convention.
     descriptors : list of (m_i, d) uint8
-        Descriptors as the database stores them (see :func:`~calyxcheck.features.descriptors_to_uint8`).
+        Descriptor rows as the database stores them (see :func:`~calyxcheck.features.encode_descriptors`).
     point3D_ids : list of (m_i,) int64
         The model's 3D point observed by each keypoint, -1 when none.
     point_ids : (p,) int64, sorted
@@ -361,18 +361,25 @@ class ReferenceIndex:
                 and feature_conf(conf["features"]) != feature_conf(reference_features):
             log.warning("localize.features %s differ from the reference's %s; matching suffers",
                         conf["features"], reference_features)
+        ftype = feature_conf(fconf)["type"]
+        if reference_features is not None and feature_conf(reference_features)["type"] != ftype:
+            raise LocalizationError(f"{database}: the reference holds {feature_conf(reference_features)['type']} "
+                                    f"descriptors; localize.features cannot switch them to {ftype}")
 
         # vocabulary: a fixed-seed sample (memory stays bounded whatever the model's size)
         rng = np.random.default_rng(int(conf["seed"]))
         per_image = max(1, math.ceil(conf["vocabulary_samples"] / len(images)))
-        sample = [descriptors_from_uint8(d[rng.choice(len(d), min(per_image, len(d)), replace=False)])
-                  for d in descriptors if len(d)]
+        try:
+            sample = [decode_descriptors(d[rng.choice(len(d), min(per_image, len(d)), replace=False)], ftype)
+                      for d in descriptors if len(d)]
+        except ValueError as e:
+            raise LocalizationError(f"{database}: {e}") from e
         try:
             vocab = Vocabulary.train(sample, k=int(conf["vocabulary_size"]),
                                      max_samples=int(conf["vocabulary_samples"]), seed=int(conf["seed"]))
         except ValueError as e:
             raise LocalizationError(f"{database}: {e}") from e
-        vlad = np.stack([vocab.vlad(descriptors_from_uint8(d)) for d in descriptors]).astype(np.float32)
+        vlad = np.stack([vocab.vlad(decode_descriptors(d, ftype)) for d in descriptors]).astype(np.float32)
         index = cls(
             names=[img.name for img in images],
             image_ids=np.array([db_ids[img.name] for img in images], np.int64),
@@ -392,7 +399,8 @@ class ReferenceIndex:
     def features(self, i: int) -> Features:
         """Features of reference image ``i`` (float descriptors, L2-normalised)."""
         return Features(self.keypoints[i], np.zeros(len(self.keypoints[i]), np.float32),
-                        descriptors_from_uint8(self.descriptors[i]))
+                        decode_descriptors(self.descriptors[i], self.features_conf.get("type", "sift")),
+                        (self.camera.width, self.camera.height))
 
     def points(self, ids: np.ndarray) -> np.ndarray:
         """(k,) 3D point ids (all present in the model) -> (k, 3) positions, CT mm."""
@@ -531,6 +539,7 @@ class _Localizer:
         self.mask = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
         self.extractor = make_extractor(index.features_conf)
         self.fconf = self.extractor.conf
+        self.matcher = make_matcher(self.fconf)
         self.pycolmap = pycolmap
         self.pnp_camera = pycolmap.Camera(model="OPENCV", width=camera.width, height=camera.height,
                                           params=camera.to_colmap_params())
@@ -551,9 +560,11 @@ class _Localizer:
         if grey.ndim == 3:
             grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
         q = self.extractor(grey, self.mask)
-        # the same uint8 round trip as the reference's descriptors, so both sides match alike
-        qdesc = descriptors_from_uint8(descriptors_to_uint8(q.descriptors))
-        return _Extracted(q, qdesc, time.perf_counter() - t0)
+        # the same storage round trip as the reference's descriptors, so both sides match alike
+        t = self.fconf["type"]
+        q = Features(q.keypoints, q.scales, decode_descriptors(encode_descriptors(q.descriptors, t), t),
+                     q.image_size)
+        return _Extracted(q, q.descriptors, time.perf_counter() - t0)
 
     def __call__(self, grey: np.ndarray | _Extracted, prior_centre: np.ndarray | None) -> _FrameResult:
         """Steps 1-4 of one frame: ``grey`` (h, w) uint8, or its :meth:`extract` result."""
@@ -582,8 +593,7 @@ class _Localizer:
             if conf["max_survivors"] and len(corr_q) >= conf["max_survivors"]:
                 break
             tried += 1
-            m = match(qdesc, descriptors_from_uint8(index.descriptors[i]),
-                      self.fconf["ratio"], self.fconf["mutual"])
+            m = self.matcher(q, index.features(i))
             if len(m) < conf["min_inliers"]:
                 continue
             if q_norm is None:

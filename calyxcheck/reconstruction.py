@@ -27,7 +27,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .camera import Camera
-from .features import Features, descriptors_to_uint8, make_extractor, match, verify_pair
+from .features import (
+    Features,
+    colmap_descriptor_type,
+    encode_descriptors,
+    make_extractor,
+    make_matcher,
+    match,
+    verify_pair,
+)
 from .io import atomic_write_json, atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
 
@@ -169,6 +177,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     extractor = make_extractor(conf["features"])
+    ftype = extractor.conf["type"]
     keyframes: list[tuple[str, int, Features]] = []
     videos: list[str] = []
     n_frames = 0
@@ -210,12 +219,12 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
                             axis=1).astype(np.float32)
         db.write_keypoints(ids[name], kp)
         db.write_descriptors(ids[name], pycolmap.FeatureDescriptors(
-            pycolmap.FeatureExtractorType.SIFT, descriptors_to_uint8(f.descriptors)))
-    fconf = extractor.conf
+            colmap_descriptor_type(ftype), encode_descriptors(f.descriptors, ftype)))
+    matcher = make_matcher(extractor.conf)
     n_verified = 0
     for k, (i, j) in enumerate(pairs):
         fi, fj = keyframes[i][2], keyframes[j][2]
-        m = match(fi.descriptors, fj.descriptors, fconf["ratio"], fconf["mutual"])
+        m = matcher(fi, fj)
         if len(m) >= conf["min_matches"]:
             id1, id2 = ids[names[i]], ids[names[j]]
             db.write_matches(id1, id2, m.astype(np.uint32))
@@ -274,7 +283,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "per_video_registered": {v: float(np.mean([n in registered for n, vv in zip(names, videos) if vv == v]))
                                  for v in dict.fromkeys(videos)},
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
-        "conf": conf,
+        "conf": {**conf, "features": extractor.conf},  # resolved: what localization must use
     }
     atomic_write_json(out_dir / "reconstruction.json", summary)
     log.info("largest model: %d/%d keyframes (%.1f %%), %d points, %.2f px; %s", len(registered),

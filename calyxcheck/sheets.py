@@ -48,6 +48,40 @@ ID_COLUMNS_VIDEOS = ("video_id", "phantom_id", "operator_id", "scope_id")
 ID_COLUMNS_PHANTOMS = ("phantom_id",)
 
 
+def feature_backend(config: dict) -> dict:
+    """Resolve the top-level ``features`` / ``matcher`` choice into ``config['reconstruct']
+    ['features']`` (in place) and return that block resolved (:func:`calyxcheck.features.make_conf`).
+
+    ``auto`` is decided here, where Snakemake runs (:func:`calyxcheck.features.resolve_auto`);
+    a cluster whose head node has no GPU should name the backend. An ALIKED choice whose
+    weights are not installed fails now, with the install command, rather than in a job.
+    """
+    from .features import make_conf, resolve_auto
+
+    rec = config.setdefault("reconstruct", {})
+    block = dict(rec.get("features") or {})
+    top_f, top_m = config.get("features"), config.get("matcher")
+    if top_f is not None or top_m is not None:
+        f, _ = resolve_auto(top_f if top_f is not None else block.get("type", "sift"), "auto")
+        m_choice = top_m if top_m is not None else block.get("matcher")
+        # unnamed, the matcher follows the features: LightGlue for ALIKED (the paper's pair)
+        m = ("lightglue" if f == "aliked" else "nn-ratio") if m_choice is None else \
+            resolve_auto(f, m_choice)[1]
+        block.update(type=f, matcher=m)
+    try:
+        resolved = make_conf(block)
+    except ValueError as e:
+        raise ValueError(f"config features/matcher: {e}") from None
+    rec["features"] = block
+    if resolved["type"] == "aliked":
+        from .learned import weights_path
+
+        weights_path("aliked-n16")
+        if resolved["matcher"] == "lightglue":
+            weights_path("aliked_lightglue")
+    return resolved
+
+
 def check_config_values(config, path: str = "config") -> None:
     """Raise ValueError naming every number in ``config`` that is NaN or infinite.
 

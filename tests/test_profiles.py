@@ -258,3 +258,21 @@ def test_rule_parser_sees_a_missing_declaration():
     assert rules["a"]["threads"] == "2" and "runtime=5" in rules["a"]["resources"]
     assert "threads" not in rules["b"] and rules["b"]["resources"] == "mem_mb=10"
     assert "resources" not in rules["c"] and "runtime=1" in rules["c"]["params"]
+
+
+def test_learned_features_route_reconstruct_and_localize_to_a_gpu(cohort):
+    """`--config features=aliked` (issue 7): the jobs that run ALIKED / LightGlue ask SLURM for
+    a GPU (resources gpu=1), the others do not; with SIFT no job does."""
+    def gpu_rules(*extra: str) -> set[str]:
+        proc = snakemake(cohort, *SLURM_ARGS, "-n", *extra)
+        text = output(proc)
+        assert proc.returncode == 0, text
+        jobs = re.findall(r"^rule (\w+):\n(?:.*\n)*?\s+resources: (.*)$", text, re.MULTILINE)
+        assert jobs, text
+        return {rule for rule, res in jobs if re.search(r"\bgpu=1\b", res)}, {r for r, _ in jobs}
+
+    learned, rules = gpu_rules("--config", "features=aliked", "matcher=lightglue")
+    assert "reconstruct" in rules and "localize" in rules, rules
+    assert learned == {"reconstruct", "localize"}, learned
+    sift, _ = gpu_rules()
+    assert sift == set()

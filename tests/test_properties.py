@@ -353,9 +353,22 @@ def _leaf(sub: dict):
     return None
 
 
+def _resolve(sub: dict) -> dict:
+    """A sub-schema with a local ``$ref`` (``#/$defs/name``) merged in, and an ``anyOf`` of null
+    or one object reduced to that object (localize.features)."""
+    if "anyOf" in sub:
+        objects = [_resolve(s) for s in sub["anyOf"] if s.get("type") != "null"]
+        if len(objects) == 1:
+            sub = {**{k: v for k, v in sub.items() if k != "anyOf"}, **objects[0]}
+    if "$ref" in sub:
+        name = sub["$ref"].removeprefix("#/$defs/")
+        sub = {**_schema()["$defs"][name], **{k: v for k, v in sub.items() if k != "$ref"}}
+    return sub
+
+
 def _blocks(schema=None, path=()):
     """(path, schema) of every object of the config schema with its own properties."""
-    schema = _schema() if schema is None else schema
+    schema = _schema() if schema is None else _resolve(schema)
     if schema.get("type") == "object" and "properties" in schema:
         yield path, schema
         for name, sub in schema["properties"].items():

@@ -8,7 +8,7 @@ from snakemake.logging import logger
 from snakemake.utils import validate
 
 from calyxcheck.io import SheetError
-from calyxcheck.sheets import check_config_values, load_samples, wildcard_regex
+from calyxcheck.sheets import check_config_values, feature_backend, load_samples, wildcard_regex
 
 
 validate(config, schema="../schemas/config.schema.yaml")
@@ -16,6 +16,11 @@ try:
     check_config_values(config)           # NaN passes every JSON Schema bound
 except ValueError as e:
     raise WorkflowError(str(e)) from None
+
+# top-level `features` / `matcher` (`auto`: ALIKED + LightGlue with CUDA, else SIFT) decide the
+# backend of both stages; localization takes it from the reference it is given
+FEATURES = feature_backend(config)
+LEARNED = FEATURES["type"] != "sift"      # such jobs declare resources gpu=1
 
 SCRIPTS = Path(workflow.basedir) / "scripts"
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"

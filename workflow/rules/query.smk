@@ -29,6 +29,7 @@ rule localize:
     resources:
         mem_mb=3000,
         runtime=60,
+        **({"gpu": 1} if LEARNED else {}),
     conda:
         CONDA_ENV
     script:

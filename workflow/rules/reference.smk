@@ -28,6 +28,8 @@ rule reconstruct:
     resources:
         mem_mb=6000,
         runtime=60,
+        # ALIKED + LightGlue run on a GPU where there is one (a SLURM profile routes on it)
+        **({"gpu": 1} if LEARNED else {}),
     conda:
         CONDA_ENV
     script:
