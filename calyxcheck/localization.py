@@ -101,6 +101,7 @@ DEFAULT_CONF = {
     "vocabulary_size": 64,       # VLAD words (trained on the reference descriptors)
     "vocabulary_samples": 10000,  # descriptors sampled to train it (k-means++ cost grows with it)
     "max_survivors": 3,          # stop matching once this many candidates survived (0: all)
+    "triangulated_only": True,   # match only the reference keypoints that have a 3D point
     "min_inliers": 15,           # essential-matrix inliers for a candidate to survive
     "min_inlier_ratio": 0.25,    # ... and inliers / matches
     "ransac_px": 1.0,            # essential-matrix RANSAC threshold, px (undistorted)
@@ -396,11 +397,15 @@ class ReferenceIndex:
         return index
 
     # ------------------------------------------------------------------ queries
-    def features(self, i: int) -> Features:
-        """Features of reference image ``i`` (float descriptors, L2-normalised)."""
-        return Features(self.keypoints[i], np.zeros(len(self.keypoints[i]), np.float32),
-                        decode_descriptors(self.descriptors[i], self.features_conf.get("type", "sift")),
-                        (self.camera.width, self.camera.height))
+    def features(self, i: int, triangulated_only: bool = False) -> tuple[Features, np.ndarray]:
+        """Features of reference image ``i`` (float descriptors, L2-normalised) and the
+        (n,) indices of its keypoints they are; ``triangulated_only``: only the keypoints that
+        are observations of a 3D point (the only ones PnP can use)."""
+        sel = np.nonzero(self.point3D_ids[i] >= 0)[0] if triangulated_only else \
+            np.arange(len(self.keypoints[i]))
+        return Features(self.keypoints[i][sel], np.zeros(len(sel), np.float32),
+                        decode_descriptors(self.descriptors[i][sel], self.features_conf.get("type", "sift")),
+                        (self.camera.width, self.camera.height)), sel
 
     def points(self, ids: np.ndarray) -> np.ndarray:
         """(k,) 3D point ids (all present in the model) -> (k, 3) positions, CT mm."""
@@ -593,7 +598,9 @@ class _Localizer:
             if conf["max_survivors"] and len(corr_q) >= conf["max_survivors"]:
                 break
             tried += 1
-            m = self.matcher(q, index.features(i))
+            ref, sel = index.features(i, bool(conf["triangulated_only"]))
+            m = self.matcher(q, ref)
+            m[:, 1] = sel[m[:, 1]]                  # back to the image's keypoint indices
             if len(m) < conf["min_inliers"]:
                 continue
             if q_norm is None:

@@ -99,7 +99,8 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     out = {"video": video, "width": w, "frames": n,
            "localize_ms": 1000 * (t1 - t0) / n, "visibility_ms": 1000 * (t2 - t1) / n,
            "visitation_ms": 1000 * (t3 - t2) / n,
-           "features_ms": 1000 * meta["timings_s"]["features_s"] / n,
+           **{f"{k[:-2]}_ms": 1000 * meta["timings_s"][k] / n
+              for k in ("features_s", "retrieval_s", "matching_s", "pnp_s")},
            "localized": float(np.mean(poses["localized"].to_numpy()))}
     if gt_dir is not None and (gt_dir / "poses" / f"{video}.parquet").is_file():
         err = ground_truth_errors(poses, gt_dir / "poses" / f"{video}.parquet")
@@ -142,6 +143,7 @@ def main(argv=None) -> int:
                   "localize", file=sys.stderr)
 
     keys = ("features_ms", "localize_ms", "visibility_ms", "visitation_ms")
+    parts = ("features_ms", "retrieval_ms", "matching_ms", "pnp_ms")
     print(f"threads {args.threads}, width {args.width or 'native'}, {args.repeat} repeat(s), medians")
     print(f"{'video':<22}{'px':>5}{'frames':>7}{'feat ms':>8}{'loc ms':>8}{'vis ms':>8}{'vst ms':>8}"
           f"{'s/1000':>8}{'fps':>7}{'loc %':>7}{'err mean':>9}{'median':>8}{'p90':>7}{'max':>7}{'>10mm':>6}")
@@ -163,7 +165,11 @@ def main(argv=None) -> int:
           f"{tot['localize_ms'] / tot_frames:>8.1f}{tot['visibility_ms'] / tot_frames:>8.1f}"
           f"{tot['visitation_ms'] / tot_frames:>8.2f}{per:>8.1f}{1000 / per:>7.1f}")
     print("(s/1000: stage-2 seconds per 1000 frames = the sum of the three steps' ms per frame; "
-          "feat ms is inside loc ms, and runs in a second thread when threads >= 2)")
+          "feat ms is inside loc ms, and runs in worker threads when threads >= 2)")
+    print("\nlocalize by step, ms per frame (thread time; medians over repeats, pooled over videos)")
+    pooled = {k: sum(statistics.median(x[k] for x in rows[v]) * rows[v][0]["frames"] for v in videos)
+              / max(tot_frames, 1) for k in parts}
+    print("  ".join(f"{k[:-3]} {pooled[k]:.1f}" for k in parts))
     return 0
 
 
