@@ -155,7 +155,7 @@ def encode_descriptors(desc: np.ndarray, feature_type: str = "sift") -> np.ndarr
     """
     if feature_type == "sift":
         return descriptors_to_uint8(desc)
-    return np.ascontiguousarray(desc, np.float32).view(np.uint8).reshape(len(desc), -1)
+    return np.ascontiguousarray(desc, np.float32).view(np.uint8).reshape(len(desc), 4 * desc.shape[1])
 
 
 def decode_descriptors(rows: np.ndarray, feature_type: str = "sift") -> np.ndarray:
@@ -165,7 +165,7 @@ def decode_descriptors(rows: np.ndarray, feature_type: str = "sift") -> np.ndarr
     if rows.shape[1] % 4:
         raise ValueError(f"{rows.shape[1]} bytes per descriptor is not a float32 {feature_type} "
                          "descriptor (the database holds another feature type)")
-    return np.ascontiguousarray(rows).view(np.float32).reshape(len(rows), -1)
+    return np.ascontiguousarray(rows).view(np.float32).reshape(len(rows), rows.shape[1] // 4)
 
 
 def colmap_descriptor_type(feature_type: str):

@@ -6,9 +6,11 @@ into the CT frame, with its ``database.db`` and ``keyframes.parquet``) is loaded
 
 1. local features (:mod:`calyxcheck.features`, with the same settings as the reference) inside
    the field stop;
-2. candidate reference images: the top ``retrieval_k`` by global VLAD retrieval
-   (:mod:`calyxcheck.retrieval`; the paper uses NetVLAD), plus a temporal prior -- the
-   ``prior_k`` reference images whose camera centres are nearest the last accepted pose;
+2. candidate reference images: the top ``retrieval_k`` by global retrieval -- VLAD
+   (:mod:`calyxcheck.retrieval`), or NetVLAD as in the paper when ``netvlad_checkpoint`` is
+   configured (:mod:`calyxcheck.netvlad`; the reference's descriptors are those stage 1 stored
+   in ``keyframes.parquet``) -- plus a temporal prior: the ``prior_k`` reference images whose
+   camera centres are nearest the last accepted pose;
 3. local matching to each candidate and a RANSAC essential-matrix filter
    (:func:`calyxcheck.features.verify_pair`) that drops a candidate with fewer than
    ``min_inliers`` inliers or an inlier ratio below ``min_inlier_ratio``;
@@ -96,10 +98,14 @@ DEFAULT_CONF = {
     "features": None,            # extractor settings; None: those the reference was built with
     "min_sharpness_rel": 0.35,   # main(): frames below this share of the median sharpness: blurred
     "min_features": 30,          # fewer query features: too_few_features
-    "retrieval_k": 10,           # candidates by VLAD retrieval
+    "retrieval_k": 10,           # candidates by global (VLAD or NetVLAD) retrieval
     "prior_k": 5,                # plus the reference images nearest the last accepted pose
     "vocabulary_size": 64,       # VLAD words (trained on the reference descriptors)
     "vocabulary_samples": 10000,  # descriptors sampled to train it (k-means++ cost grows with it)
+    # NetVLAD checkpoint (calyxcheck.netvlad) for retrieval instead of VLAD; None: VLAD. The
+    # reference must have been built with the same one (keyframes.parquet global_descriptor)
+    "netvlad_checkpoint": None,
+    "netvlad_resize_px": None,   # NetVLAD input: longer image side resized to this; None: native
     "max_survivors": 3,          # stop matching once this many candidates survived (0: all)
     "triangulated_only": True,   # match only the reference keypoints that have a 3D point
     "min_inliers": 15,           # essential-matrix inliers for a candidate to survive
@@ -187,7 +193,9 @@ class ReferenceIndex:
 
     The VLAD vocabulary is trained here on a sample of the reference descriptors. It is
     deterministic: the sample is drawn and k-means is seeded from ``seed`` alone, so the same
-    reference and settings always give the same vocabulary and hence the same retrieval.
+    reference and settings always give the same vocabulary and hence the same retrieval. With
+    ``netvlad_checkpoint`` set there is no vocabulary: the global descriptors are the NetVLAD
+    ones stage 1 stored in ``keyframes.parquet`` (column ``global_descriptor``).
 
     Attributes
     ----------
@@ -217,11 +225,14 @@ class ReferenceIndex:
         The model's (first) camera, for a consistency check against the query intrinsics.
     features_conf : dict
         The feature-extractor settings queries must use.
-    vocabulary : Vocabulary
-    vlad : (n, k * d) float32
-        Global descriptors of the reference images, L2-normalised.
+    vocabulary : Vocabulary or None
+        None with NetVLAD.
+    vlad : (n, D) float32
+        Global descriptors of the reference images, L2-normalised: VLAD (D = k * d) or NetVLAD.
     source : str
         The model folder it was built from.
+    retrieval : str
+        ``"vlad"`` or ``"netvlad"``: what ``vlad`` holds.
     """
 
     names: list[str]
@@ -238,9 +249,10 @@ class ReferenceIndex:
     centres: np.ndarray
     camera: Camera
     features_conf: dict
-    vocabulary: Vocabulary
+    vocabulary: Vocabulary | None
     vlad: np.ndarray
     source: str = ""
+    retrieval: str = "vlad"
 
     def __len__(self) -> int:
         return len(self.names)
@@ -251,16 +263,19 @@ class ReferenceIndex:
         """The index of a stage-1 output folder ``reference/{phantom}/``.
 
         Reads ``sfm_ct/``, ``database.db``, ``keyframes.parquet`` and, when present,
-        ``reconstruction.json`` (for the feature settings the reference was built with).
+        ``reconstruction.json`` (for the feature settings the reference was built with, and
+        to warn when its NetVLAD settings differ from ``conf``'s).
         """
         d = Path(reference_dir)
         features_conf = None
         rj = d / "reconstruction.json"
         if rj.is_file():
             try:
-                features_conf = json.loads(rj.read_text()).get("conf", {}).get("features")
+                ref_conf = json.loads(rj.read_text()).get("conf", {})
+                features_conf = ref_conf.get("features")
             except (json.JSONDecodeError, AttributeError) as e:
                 raise LocalizationError(f"{rj}: not a reconstruction summary ({e})") from e
+            _check_netvlad_settings(make_conf(conf), ref_conf, rj)
         return cls.from_files(d / "sfm_ct", d / "database.db", d / "keyframes.parquet", conf,
                               reference_features=features_conf)
 
@@ -275,7 +290,7 @@ class ReferenceIndex:
         database : its COLMAP ``database.db`` (keypoints +0.5 px, uint8 descriptors).
         keyframes : ``keyframes.parquet`` of the reconstruction (``video_id, frame, name``).
         conf : localization settings (:data:`DEFAULT_CONF`; ``features``, ``vocabulary_size``,
-            ``vocabulary_samples`` and ``seed`` are used here).
+            ``vocabulary_samples``, ``seed`` and ``netvlad_checkpoint`` are used here).
         reference_features : the extractor settings the reference was built with; used when
             ``conf['features']`` is None.
 
@@ -283,7 +298,9 @@ class ReferenceIndex:
         ------
         LocalizationError
             A file is missing or unreadable, the model has no registered image or 3D point, or
-            the database or keyframe table does not belong to the model.
+            the database or keyframe table does not belong to the model; with
+            ``netvlad_checkpoint``, the keyframe table has no usable ``global_descriptor``
+            column (the reference was built without NetVLAD).
         """
         import pycolmap
 
@@ -367,20 +384,25 @@ class ReferenceIndex:
             raise LocalizationError(f"{database}: the reference holds {feature_conf(reference_features)['type']} "
                                     f"descriptors; localize.features cannot switch them to {ftype}")
 
-        # vocabulary: a fixed-seed sample (memory stays bounded whatever the model's size)
-        rng = np.random.default_rng(int(conf["seed"]))
-        per_image = max(1, math.ceil(conf["vocabulary_samples"] / len(images)))
-        try:
-            sample = [decode_descriptors(d[rng.choice(len(d), min(per_image, len(d)), replace=False)], ftype)
-                      for d in descriptors if len(d)]
-        except ValueError as e:
-            raise LocalizationError(f"{database}: {e}") from e
-        try:
-            vocab = Vocabulary.train(sample, k=int(conf["vocabulary_size"]),
-                                     max_samples=int(conf["vocabulary_samples"]), seed=int(conf["seed"]))
-        except ValueError as e:
-            raise LocalizationError(f"{database}: {e}") from e
-        vlad = np.stack([vocab.vlad(decode_descriptors(d, ftype)) for d in descriptors]).astype(np.float32)
+        if conf["netvlad_checkpoint"] is not None:
+            # NetVLAD: the descriptors stage 1 computed with the network, nothing to train
+            vocab = None
+            vlad = _stored_global_descriptors(kf, [img.name for img in images], keyframes)
+        else:
+            # vocabulary: a fixed-seed sample (memory stays bounded whatever the model's size)
+            rng = np.random.default_rng(int(conf["seed"]))
+            per_image = max(1, math.ceil(conf["vocabulary_samples"] / len(images)))
+            try:
+                sample = [decode_descriptors(d[rng.choice(len(d), min(per_image, len(d)), replace=False)], ftype)
+                          for d in descriptors if len(d)]
+            except ValueError as e:
+                raise LocalizationError(f"{database}: {e}") from e
+            try:
+                vocab = Vocabulary.train(sample, k=int(conf["vocabulary_size"]),
+                                         max_samples=int(conf["vocabulary_samples"]), seed=int(conf["seed"]))
+            except ValueError as e:
+                raise LocalizationError(f"{database}: {e}") from e
+            vlad = np.stack([vocab.vlad(decode_descriptors(d, ftype)) for d in descriptors]).astype(np.float32)
         index = cls(
             names=[img.name for img in images],
             image_ids=np.array([db_ids[img.name] for img in images], np.int64),
@@ -389,7 +411,7 @@ class ReferenceIndex:
             keypoints=keypoints, descriptors=descriptors, point3D_ids=point3D_ids,
             point_ids=pids, point_xyz=xyz, R=R, t=t, centres=camera_center(R, t),
             camera=model_camera, features_conf=dict(fconf), vocabulary=vocab, vlad=vlad,
-            source=str(model_dir),
+            source=str(model_dir), retrieval="vlad" if vocab is not None else "netvlad",
         )
         log.info("reference %s: %d registered images, %d 3D points, %d features (median %d / image)",
                  model_dir, len(images), len(pids), sum(len(k) for k in keypoints),
@@ -419,6 +441,52 @@ class ReferenceIndex:
         k = min(k, len(d))
         idx = np.argpartition(d, k - 1)[:k]
         return idx[np.argsort(d[idx])]
+
+
+def _stored_global_descriptors(kf: pa.Table, names: list[str], keyframes: Path) -> np.ndarray:
+    """(n, D) float32 NetVLAD descriptors of the images ``names`` from the keyframe table's
+    ``global_descriptor`` column (rows matched by name), as stage 1 wrote them."""
+    col = "global_descriptor"
+    if col not in kf.column_names:
+        raise LocalizationError(
+            f"{keyframes}: no '{col}' column: the reference was built without NetVLAD, but "
+            "localize.netvlad_checkpoint is set; set reconstruct.netvlad_checkpoint (the same "
+            "checkpoint) and rebuild the reference, or set localize.netvlad_checkpoint to null "
+            "for VLAD")
+    row_of = {name: i for i, name in enumerate(kf["name"].to_pylist())}
+    rows = kf[col].take(pa.array([row_of[n] for n in names], pa.int64())).combine_chunks()
+    if not (pa.types.is_list(rows.type) or pa.types.is_large_list(rows.type)) or rows.null_count:
+        raise LocalizationError(f"{keyframes}: '{col}' is not a list of numbers per image "
+                                f"({rows.type}, {rows.null_count} null)")
+    lengths = rows.value_lengths().to_numpy(zero_copy_only=False)
+    if len(set(lengths.tolist())) != 1 or lengths[0] == 0:
+        raise LocalizationError(f"{keyframes}: the images' '{col}' have different or no lengths "
+                                f"({sorted(set(lengths.tolist()))[:5]})")
+    try:
+        values = rows.flatten().to_numpy(zero_copy_only=False).astype(np.float32)
+    except (pa.ArrowInvalid, TypeError, ValueError) as e:
+        raise LocalizationError(f"{keyframes}: '{col}' does not hold numbers ({e})") from e
+    out = values.reshape(len(names), int(lengths[0]))
+    if not np.isfinite(out).all():
+        raise LocalizationError(f"{keyframes}: '{col}' holds non-finite values")
+    return np.ascontiguousarray(out)
+
+
+def _check_netvlad_settings(conf: dict, ref_conf: dict, summary: Path) -> None:
+    """Warn when localization's NetVLAD settings differ from those the reference was built with
+    (its ``reconstruction.json`` ``conf``): query and reference descriptors must come from the
+    same network on the same input size."""
+    ckpt = conf["netvlad_checkpoint"]
+    ref_ckpt = ref_conf.get("netvlad_checkpoint") if isinstance(ref_conf, dict) else None
+    if ckpt is None or ref_ckpt is None:
+        return                           # VLAD; or NetVLAD without a reference to compare
+    if Path(ckpt).expanduser().resolve() != Path(ref_ckpt).expanduser().resolve():
+        log.warning("localize.netvlad_checkpoint %s is not the checkpoint the reference was "
+                    "built with (%s, %s); retrieval needs the same network", ckpt, ref_ckpt, summary)
+    if conf["netvlad_resize_px"] != ref_conf.get("netvlad_resize_px"):
+        log.warning("localize.netvlad_resize_px %s differs from the reference's %s (%s); "
+                    "retrieval suffers", conf["netvlad_resize_px"],
+                    ref_conf.get("netvlad_resize_px"), summary)
 
 
 # ---------------------------------------------------------------------- spatio-temporal filters
@@ -494,11 +562,13 @@ class _FrameResult:
 @dataclass
 class _Extracted:
     """Step 1's output for one frame: the features, their descriptors after the uint8 round
-    trip (n, d) float32, and the seconds it took."""
+    trip (n, d) float32, the seconds it took, and with NetVLAD the frame's (D,) float32 global
+    descriptor (None with VLAD, which is computed from the descriptors in step 2)."""
 
     features: Features
     descriptors: np.ndarray
     seconds: float
+    global_descriptor: np.ndarray | None = None
 
 
 def _prefetch(items: Iterable, fn: Callable, workers: int, depth: int = 6):
@@ -556,11 +626,42 @@ class _Localizer:
         # undistorted normalized keypoints of the reference frames, computed when a frame is
         # first a candidate (the undistortion is fixed-point iteration, ~1.5 ms per call)
         self._ref_normalized: dict[int, np.ndarray] = {}
+        self.netvlad = self._netvlad(index, conf)
         self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s"), 0.0)
-        self.n_candidates = self.n_survivors = 0
+        self.n_candidates = self.n_survivors = self.n_retrievals = 0
+
+    def _netvlad(self, index: ReferenceIndex, conf: dict):
+        """The NetVLAD network of ``conf['netvlad_checkpoint']`` (None: VLAD), checked against
+        what the index holds."""
+        ckpt = conf["netvlad_checkpoint"]
+        if ckpt is None:
+            if index.retrieval != "vlad":
+                raise LocalizationError(f"the index of {index.source} holds NetVLAD descriptors; "
+                                        "localize.netvlad_checkpoint must name the network")
+            return None
+        if index.retrieval != "netvlad":
+            raise LocalizationError(f"the index of {index.source} holds VLAD descriptors: build it "
+                                    "with localize.netvlad_checkpoint set (the reference's "
+                                    "keyframes.parquet must hold NetVLAD global_descriptor)")
+        from .netvlad import NetVLADDescriptor, NetVLADUnavailable
+
+        try:
+            # one torch thread per call, as ALIKED: extract runs in the feature worker threads
+            net = NetVLADDescriptor(ckpt, device=str(self.fconf.get("device", "auto")),
+                                    resize_px=conf["netvlad_resize_px"], num_threads=1)
+        except (NetVLADUnavailable, ValueError) as e:
+            raise LocalizationError(f"localize.netvlad_checkpoint: {e}") from e
+        if net.dim != index.vlad.shape[1]:
+            raise LocalizationError(
+                f"localize.netvlad_checkpoint {ckpt} gives {net.dim}-D descriptors but the reference "
+                f"{index.source} holds {index.vlad.shape[1]}-D ones (keyframes.parquet "
+                "global_descriptor): it was built with another NetVLAD network; use the same "
+                "checkpoint for reconstruct and localize")
+        return net
 
     def extract(self, grey: np.ndarray) -> _Extracted:
-        """Step 1 alone (thread-safe: no state is touched), so it can run ahead of the rest."""
+        """Step 1 alone (thread-safe: no state is touched), so it can run ahead of the rest;
+        with NetVLAD, the frame's global descriptor too."""
         t0 = time.perf_counter()
         if grey.ndim == 3:
             grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
@@ -569,7 +670,24 @@ class _Localizer:
         t = self.fconf["type"]
         q = Features(q.keypoints, q.scales, decode_descriptors(encode_descriptors(q.descriptors, t), t),
                      q.image_size)
-        return _Extracted(q, q.descriptors, time.perf_counter() - t0)
+        # NetVLAD here, in the worker threads (the model is only read), so its time is part of
+        # features_s and retrieval_s is the similarity search alone; not for a frame that
+        # fails on too few features before retrieval
+        g = None
+        if self.netvlad is not None and self.conf["retrieval_k"] > 0 \
+                and len(q) >= self.conf["min_features"]:
+            g = self.netvlad(grey, self.mask)
+        return _Extracted(q, q.descriptors, time.perf_counter() - t0, g)
+
+    def _retrieve(self, ex: _Extracted, qdesc: np.ndarray) -> list[int]:
+        """Step 2's global retrieval: the top ``retrieval_k`` reference images of one frame."""
+        if self.netvlad is None:
+            g = self.index.vocabulary.vlad(qdesc)
+        elif ex.global_descriptor is None:
+            raise ValueError("NetVLAD retrieval needs the global descriptor of extract()")
+        else:
+            g = ex.global_descriptor
+        return [int(i) for i in top_k(g[None], self.index.vlad, int(self.conf["retrieval_k"]))[0]]
 
     def __call__(self, grey: np.ndarray | _Extracted, prior_centre: np.ndarray | None) -> _FrameResult:
         """Steps 1-4 of one frame: ``grey`` (h, w) uint8, or its :meth:`extract` result."""
@@ -581,22 +699,34 @@ class _Localizer:
         if len(q) < conf["min_features"]:
             return _FrameResult("too_few_features")
 
-        retrieved = list(top_k(index.vocabulary.vlad(qdesc)[None], index.vlad, int(conf["retrieval_k"]))[0]) \
-            if conf["retrieval_k"] > 0 else []
         # the temporal prior first: next to the last accepted pose the reference frames almost
-        # always survive, so max_survivors is reached after a few candidates
+        # always survive, so max_survivors is reached before any retrieved frame is tried; the
+        # global retrieval is then computed only when the prior's frames run out (the same
+        # candidates in the same order as computing it up front, at a fraction of the cost)
         cand = [] if prior_centre is None else [int(i) for i in index.nearest(prior_centre, int(conf["prior_k"]))]
-        cand += [int(i) for i in retrieved if int(i) not in cand]
-        t2 = time.perf_counter()
-        self.timings["retrieval_s"] += t2 - t1
+        retrieval_done = conf["retrieval_k"] <= 0
+        self.timings["retrieval_s"] += time.perf_counter() - t1
 
         # steps 3-4: matching, the essential-matrix filter, and 2D-3D correspondences
         corr_q, corr_p, weight = [], [], []
         tried = 0
         q_norm = None
-        for i in cand:
+        t_retrieval = 0.0
+        t2 = time.perf_counter()
+        k = 0
+        while True:
             if conf["max_survivors"] and len(corr_q) >= conf["max_survivors"]:
                 break
+            if k == len(cand):
+                if retrieval_done:
+                    break
+                t_r = time.perf_counter()
+                cand += [i for i in self._retrieve(ex, qdesc) if i not in cand]
+                retrieval_done = True
+                t_retrieval += time.perf_counter() - t_r
+                continue
+            i = cand[k]
+            k += 1
             tried += 1
             ref, sel = index.features(i, bool(conf["triangulated_only"]))
             m = self.matcher(q, ref)
@@ -622,8 +752,10 @@ class _Localizer:
             corr_p.append(pid[has])
             weight.append(np.full(int(has.sum()), n_inl))
         self.n_candidates += tried
+        self.n_retrievals += int(retrieval_done and conf["retrieval_k"] > 0)
         t3 = time.perf_counter()
-        self.timings["matching_s"] += t3 - t2
+        self.timings["matching_s"] += t3 - t2 - t_retrieval
+        self.timings["retrieval_s"] += t_retrieval
         if not corr_q:
             return _FrameResult("no_retrieval_match")
         qi, pid = _dedupe(np.concatenate(corr_q), np.concatenate(corr_p), np.concatenate(weight))
@@ -762,6 +894,7 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
                       "per_frame_ms": round(1000 * elapsed / max(k, 1), 1)},
         "n_candidates_mean": round(loc.n_candidates / max(k, 1), 2),
         "n_surviving_candidates_mean": round(loc.n_survivors / max(k, 1), 2),
+        "retrieval_share": round(loc.n_retrievals / max(k, 1), 3),  # frames that needed step 2
         "n_reference_images": len(index),
         "reference": index.source,
         "conf": conf,

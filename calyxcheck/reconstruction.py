@@ -5,8 +5,9 @@ Order-invariant SfM over the frames of all reference videos of one phantom, as i
 1. local features (:mod:`calyxcheck.features`) inside the field stop;
 2. keyframes: blurred frames and near-duplicates of slow videos are dropped (a frame is kept
    when the median image motion of its matches to the last keyframe reaches ``min_flow_px``);
-3. pairs: sequential neighbours within each video plus global retrieval (VLAD on the phantom's
-   own vocabulary, :mod:`calyxcheck.retrieval`) across all keyframes — sequential pairs alone
+3. pairs: sequential neighbours within each video plus global retrieval across all keyframes
+   (VLAD on the phantom's own vocabulary, :mod:`calyxcheck.retrieval`, or NetVLAD when
+   ``netvlad_checkpoint`` is configured, :mod:`calyxcheck.netvlad`) — sequential pairs alone
    split the map and drift, retrieval closes the loops;
 4. matches and their essential-matrix inliers (OpenCV USAC) written into a COLMAP database;
 5. incremental (or global) mapping with the calibrated intrinsics held fixed; the largest model
@@ -18,8 +19,10 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2  # before pycolmap (see environment-notes.md)
 import numpy as np
@@ -49,6 +52,10 @@ DEFAULT_CONF = {
     "sequential_overlap": 6,        # pairs with the next n keyframes of the same video
     "retrieval_k": 12,              # plus the n most similar keyframes of any reference video
     "vocabulary_size": 64,
+    # NetVLAD checkpoint (calyxcheck.netvlad) for the retrieval pairs instead of VLAD; None: VLAD.
+    # Its descriptors are stored in keyframes.parquet (global_descriptor) for localization.
+    "netvlad_checkpoint": None,
+    "netvlad_resize_px": None,      # NetVLAD input: longer image side resized to this; None: native
     "min_matches": 15,              # matches written for a pair before verification
     "min_inliers": 15,              # two-view inliers for a verified pair
     "ransac_px": 1.0,               # essential-matrix RANSAC threshold, px
@@ -67,6 +74,15 @@ DEFAULT_CONF = {
 
 class ReconstructionError(RuntimeError):
     """The reference SfM failed or registered too few frames."""
+
+
+class Keyframe(NamedTuple):
+    """One keyframe of :func:`select_keyframes`."""
+
+    name: str                                # image name relative to the frames root
+    frame: int                               # source frame index
+    features: Features
+    global_descriptor: np.ndarray | None     # (D,) float32 NetVLAD descriptor, or None
 
 
 @dataclass
@@ -94,16 +110,22 @@ def feature_mask(mask_path: Path, erode_px: int = 4) -> np.ndarray:
     return cv2.erode((m > 127).astype(np.uint8) * 255, np.ones((2 * erode_px + 1,) * 2, np.uint8))
 
 
-def select_keyframes(fs: FrameSet, extractor, conf: dict) -> list[tuple[str, int, Features]]:
-    """Features of the keyframes of one video: [(image name relative to the frames root,
-    source frame index, features)], in video order."""
+def select_keyframes(fs: FrameSet, extractor, conf: dict,
+                     describe: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                     ) -> list[Keyframe]:
+    """The keyframes of one video, in video order, with their features.
+
+    ``describe`` (grey image, feature mask) -> (D,) global descriptor, e.g. a
+    :class:`calyxcheck.netvlad.NetVLADDescriptor`: called on each keyframe's image (read once
+    for both) and kept as :attr:`Keyframe.global_descriptor`; None leaves that None.
+    """
     table = pq.read_table(fs.table)
     frames = table["frame"].to_numpy()
     files = table["file"].to_pylist()
     sharp = table["sharpness"].to_numpy()
     mask = feature_mask(fs.mask)
     cut = conf["min_sharpness_rel"] * float(np.median(sharp))
-    out: list[tuple[str, int, Features]] = []
+    out: list[Keyframe] = []
     last: Features | None = None
     since = 0
     rel = Path(fs.image_dir).parent.name + "/" + Path(fs.image_dir).name
@@ -126,17 +148,19 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict) -> list[tuple[str, int
                 flow = np.linalg.norm(last.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
                 keep = float(np.median(flow)) >= conf["min_flow_px"]
         if keep:
-            out.append((f"{rel}/{name}", int(frame), f))
+            g = None if describe is None else np.asarray(describe(grey, mask), np.float32)
+            out.append(Keyframe(f"{rel}/{name}", int(frame), f, g))
             last, since = f, 0
     log.info("%s: %d keyframes of %d frames (median %d features)", fs.video_id, len(out), len(frames),
-             int(np.median([len(f) for _, _, f in out])) if out else 0)
+             int(np.median([len(k.features) for k in out])) if out else 0)
     return out
 
 
 def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[int, int]]:
     """Sequential pairs within each video plus retrieval pairs; (i, j) with i < j, unique.
 
-    videos : (n,) video id per keyframe, in video order; vlad : (n, D) global descriptors.
+    videos : (n,) video id per keyframe, in video order; vlad : (n, D) L2-normalised global
+    descriptors (VLAD or NetVLAD).
     """
     n = len(videos)
     pairs: set[tuple[int, int]] = set()
@@ -166,6 +190,11 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     out_dir : receives ``database.db``, ``sfm/`` (the largest model, COLMAP binary),
         ``keyframes.parquet`` and ``reconstruction.json``.
 
+    With ``conf['netvlad_checkpoint']`` set, the retrieval pairs come from NetVLAD descriptors
+    of the keyframes (same field-stop mask as the features), stored in ``keyframes.parquet`` as
+    the column ``global_descriptor`` (list<float32>, L2 = 1) for localization; the summary's
+    ``retrieval`` says ``netvlad`` or ``vlad``.
+
     Returns the summary written to ``reconstruction.json``; raises ReconstructionError when the
     largest model holds fewer than ``min_registered_fraction`` of the keyframes.
     """
@@ -178,25 +207,44 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     t0 = time.perf_counter()
     extractor = make_extractor(conf["features"])
     ftype = extractor.conf["type"]
-    keyframes: list[tuple[str, int, Features]] = []
+    # NetVLAD runs on each keyframe inside select_keyframes (one image read per frame); its
+    # time, model loading included, is counted in retrieval_s, not features_s
+    netvlad_s = 0.0
+    describe = None
+    if conf["netvlad_checkpoint"] is not None:
+        t = time.perf_counter()
+        net = _netvlad(conf, extractor.conf)
+        netvlad_s = time.perf_counter() - t
+
+        def describe(grey: np.ndarray, mask: np.ndarray) -> np.ndarray:
+            nonlocal netvlad_s
+            t = time.perf_counter()
+            g = net(grey, mask)
+            netvlad_s += time.perf_counter() - t
+            return g
+
+    keyframes: list[Keyframe] = []
     videos: list[str] = []
     n_frames = 0
     for fs in frame_sets:
         n_frames += pq.read_metadata(fs.table).num_rows
-        kf = select_keyframes(fs, extractor, conf)
+        kf = select_keyframes(fs, extractor, conf, describe)
         keyframes += kf
         videos += [fs.video_id] * len(kf)
     if len(keyframes) < 10:
         raise ReconstructionError(f"only {len(keyframes)} usable keyframes in "
                                   f"{', '.join(f.video_id for f in frame_sets)}")
-    timings["features_s"] = time.perf_counter() - t0
+    timings["features_s"] = time.perf_counter() - t0 - netvlad_s
 
     t = time.perf_counter()
-    vocab = Vocabulary.train([f.descriptors for _, _, f in keyframes], k=conf["vocabulary_size"],
-                             seed=conf["seed"])
-    vlad = np.stack([vocab.vlad(f.descriptors) for _, _, f in keyframes])
+    if describe is None:
+        vocab = Vocabulary.train([k.features.descriptors for k in keyframes],
+                                 k=conf["vocabulary_size"], seed=conf["seed"])
+        vlad = np.stack([vocab.vlad(k.features.descriptors) for k in keyframes])
+    else:
+        vlad = np.stack([k.global_descriptor for k in keyframes])
     pairs = make_pairs(videos, conf, vlad)
-    timings["retrieval_s"] = time.perf_counter() - t
+    timings["retrieval_s"] = time.perf_counter() - t + netvlad_s
     log.info("%d keyframes, %d pairs", len(keyframes), len(pairs))
 
     # database: one camera with the calibrated OPENCV parameters, one image per keyframe
@@ -204,7 +252,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     db_path = out_dir / "database.db"
     db_path.unlink(missing_ok=True)
     pycolmap.Database.open(db_path).close()  # import_images wants an existing database
-    names = [name for name, _, _ in keyframes]
+    names = [k.name for k in keyframes]
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "OPENCV"
     reader.camera_params = ",".join(f"{p:.10g}" for p in camera.to_colmap_params())
@@ -214,7 +262,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     missing = [n for n in names if n not in ids]
     if missing:
         raise ReconstructionError(f"COLMAP did not import {len(missing)} images, e.g. {missing[0]}")
-    for name, _, f in keyframes:
+    for name, _, f, _ in keyframes:
         kp = np.concatenate([f.keypoints + 0.5, f.scales[:, None], np.zeros((len(f), 1), np.float32)],
                             axis=1).astype(np.float32)
         db.write_keypoints(ids[name], kp)
@@ -223,7 +271,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     matcher = make_matcher(extractor.conf)
     n_verified = 0
     for k, (i, j) in enumerate(pairs):
-        fi, fj = keyframes[i][2], keyframes[j][2]
+        fi, fj = keyframes[i].features, keyframes[j].features
         m = matcher(fi, fj)
         if len(m) >= conf["min_matches"]:
             id1, id2 = ids[names[i]], ids[names[j]]
@@ -260,14 +308,17 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     shutil.rmtree(tmp, ignore_errors=True)
 
     registered = {img.name for img in best.images.values() if img.has_pose}
-    tab = pa.table({
+    columns = {
         "video_id": videos,
-        "frame": [fr for _, fr, _ in keyframes],
+        "frame": [k.frame for k in keyframes],
         "name": names,
         "image_id": [int(ids[n]) for n in names],
-        "n_features": [len(f) for _, _, f in keyframes],
+        "n_features": [len(k.features) for k in keyframes],
         "registered": [n in registered for n in names],
-    })
+    }
+    if describe is not None:            # the file is unchanged without NetVLAD
+        columns["global_descriptor"] = _list_column(vlad)
+    tab = pa.table(columns)
     atomic_write_parquet(tab, out_dir / "keyframes.parquet")
     frac = len(registered) / len(keyframes)
     summary = {
@@ -282,6 +333,9 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "reprojection_px": float(best.compute_mean_reprojection_error()),
         "per_video_registered": {v: float(np.mean([n in registered for n, vv in zip(names, videos) if vv == v]))
                                  for v in dict.fromkeys(videos)},
+        "retrieval": "vlad" if describe is None else "netvlad",
+        **({} if describe is None else {"netvlad_checkpoint": str(conf["netvlad_checkpoint"]),
+                                        "netvlad_dim": int(vlad.shape[1])}),
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
         "conf": {**conf, "features": extractor.conf},  # resolved: what localization must use
     }
@@ -300,6 +354,30 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
             f"(minimum {100 * conf['min_registered_fraction']:.0f} %); the reference videos may be too "
             f"blurred or too fast, or need more pairs (reconstruct.retrieval_k)")
     return summary
+
+
+def _netvlad(conf: dict, features_conf: dict):
+    """The :class:`calyxcheck.netvlad.NetVLADDescriptor` of ``conf['netvlad_checkpoint']``, on
+    the torch device of the features; a checkpoint that cannot be used is a
+    ReconstructionError naming the file."""
+    from .netvlad import NetVLADDescriptor, NetVLADUnavailable
+
+    try:
+        return NetVLADDescriptor(conf["netvlad_checkpoint"],
+                                 device=str(features_conf.get("device", "auto")),
+                                 resize_px=conf["netvlad_resize_px"],
+                                 # the job's cores; -1 (all) leaves torch's own setting
+                                 num_threads=max(0, int(conf["num_threads"])))
+    except (NetVLADUnavailable, ValueError) as e:
+        raise ReconstructionError(f"reconstruct.netvlad_checkpoint: {e}") from e
+
+
+def _list_column(rows: np.ndarray) -> pa.Array:
+    """(n, D) float32 -> a list<float32> column of n rows of D values."""
+    rows = np.ascontiguousarray(rows, np.float32)
+    n, d = rows.shape
+    offsets = pa.array(np.arange(n + 1, dtype=np.int64) * d, pa.int32())   # raises past 2**31
+    return pa.ListArray.from_arrays(offsets, pa.array(rows.ravel()))
 
 
 def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict) -> dict:

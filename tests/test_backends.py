@@ -46,6 +46,8 @@ def test_descriptor_storage_round_trip():
     rows = encode_descriptors(aliked, "aliked")
     assert rows.dtype == np.uint8 and rows.shape == (50, 512)
     assert np.array_equal(decode_descriptors(rows, "aliked"), aliked)  # lossless
+    none = decode_descriptors(encode_descriptors(np.zeros((0, 128), np.float32), "aliked"), "aliked")
+    assert none.shape == (0, 128)   # an image without (triangulated) keypoints
     with pytest.raises(ValueError, match="float32"):
         decode_descriptors(np.zeros((3, 127), np.uint8), "aliked")
 

@@ -22,6 +22,14 @@ except ValueError as e:
 FEATURES = feature_backend(config)
 LEARNED = FEATURES["type"] != "sift"      # such jobs declare resources gpu=1
 
+# NetVLAD retrieval (default off: VLAD): the query side must use the reference's network, so a
+# reconstruct.netvlad_checkpoint is localize's too unless localize names one itself
+if config["reconstruct"]["netvlad_checkpoint"] is not None \
+        and config["localize"]["netvlad_checkpoint"] is None:
+    config["localize"]["netvlad_checkpoint"] = config["reconstruct"]["netvlad_checkpoint"]
+    if config["localize"]["netvlad_resize_px"] is None:
+        config["localize"]["netvlad_resize_px"] = config["reconstruct"]["netvlad_resize_px"]
+
 SCRIPTS = Path(workflow.basedir) / "scripts"
 SCHEMAS = Path(workflow.basedir) / "workflow" / "schemas"
 # Software environment of every rule (for `--sdm conda`), relative to the rule files.

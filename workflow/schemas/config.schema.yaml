@@ -286,7 +286,9 @@ properties:
         minimum: 1
         default: 6
       retrieval_k:
-        description: Plus pairs with the n most similar keyframes (VLAD) of any reference video.
+        description: >-
+          Plus pairs with the n most similar keyframes (VLAD, or NetVLAD with
+          netvlad_checkpoint) of any reference video.
         type: integer
         minimum: 0
         default: 12
@@ -295,6 +297,24 @@ properties:
         type: integer
         minimum: 8
         default: 64
+      netvlad_checkpoint:
+        description: >-
+          Path (relative to the working directory) to a pytorch-NetVlad / Patch-NetVLAD
+          checkpoint (VGG16 + NetVLAD, optionally PCA-whitened; see calyxcheck/netvlad.py) whose
+          descriptors replace VLAD for the retrieval pairs; they are stored in
+          keyframes.parquet (column global_descriptor) for localization, which uses the same
+          network (localize.netvlad_checkpoint is set to this when null). Runs on the torch
+          device of reconstruct.features. Null = weight-free VLAD.
+        type: [string, "null"]
+        minLength: 1
+        default: null
+      netvlad_resize_px:
+        description: >-
+          NetVLAD only. Resize each frame so that its longer side has this many pixels before
+          the network (null = native resolution).
+        type: [integer, "null"]
+        minimum: 16
+        default: null
       min_matches:
         description: Matches a pair needs before geometric verification.
         type: integer
@@ -459,7 +479,9 @@ properties:
         minimum: 1
         default: 30
       retrieval_k:
-        description: Reference frames retrieved by VLAD per query frame.
+        description: >-
+          Reference frames retrieved per query frame by VLAD (or NetVLAD with
+          netvlad_checkpoint).
         type: integer
         minimum: 1
         default: 10
@@ -478,6 +500,24 @@ properties:
         type: integer
         minimum: 100
         default: 10000
+      netvlad_checkpoint:
+        description: >-
+          Path (relative to the working directory) to a pytorch-NetVlad / Patch-NetVLAD
+          checkpoint for global retrieval instead of VLAD; the reference must have been built
+          with the same one (its keyframes.parquet holds the reference descriptors). Null takes
+          reconstruct.netvlad_checkpoint; both null = weight-free VLAD. Runs on the torch device
+          of the features.
+        type: [string, "null"]
+        minLength: 1
+        default: null
+      netvlad_resize_px:
+        description: >-
+          NetVLAD only. Longer side (px) of the frames fed to the network; null takes
+          reconstruct.netvlad_resize_px when localize.netvlad_checkpoint is taken from there,
+          else native resolution. Should match the reference's.
+        type: [integer, "null"]
+        minimum: 16
+        default: null
       max_survivors:
         description: >-
           Stop matching a query frame once this many reference frames passed the
