@@ -183,7 +183,7 @@ def select_device(device: str = "auto") -> torch.device:
 
 
 @contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
+def torch_threads(n: int) -> Iterator[None]:
     """torch's CPU thread count set to ``n`` (> 0) for the block, restored after."""
     if n <= 0:
         yield
@@ -255,7 +255,7 @@ class AlikedExtractor:
             raise ValueError(f"batch_size must be >= 1, not {self.conf['batch_size']}")
         thr = max(thr, 0.0)
         self._threads = int(self.conf["num_threads"])
-        with _torch_threads(self._threads):
+        with torch_threads(self._threads):
             self.model = _cached(("aliked", "aliked-n16", str(self.device), thr),
                                  lambda: _build_aliked(self.device, thr))
 
@@ -296,7 +296,7 @@ class AlikedExtractor:
         by_shape: dict[tuple[int, ...], list[int]] = {}
         for i, g in enumerate(greys):
             by_shape.setdefault(g.shape, []).append(i)
-        with _torch_threads(self._threads), torch.inference_mode():
+        with torch_threads(self._threads), torch.inference_mode():
             for idx in by_shape.values():
                 for s in range(0, len(idx), bs):
                     chunk = idx[s:s + bs]
@@ -376,7 +376,7 @@ class LightGlueMatcher:
         args = (float(self.conf["filter_threshold"]), float(self.conf["depth_confidence"]),
                 float(self.conf["width_confidence"]))
         self._threads = int(self.conf["num_threads"])
-        with _torch_threads(self._threads):
+        with torch_threads(self._threads):
             self.model = _cached(("lightglue", "aliked_lightglue", str(self.device)) + args,
                                  lambda: _build_lightglue(self.device, *args))
 
@@ -402,7 +402,7 @@ class LightGlueMatcher:
             if len(size) != 2 or min(size) <= 0:
                 raise ValueError(f"image size must be (width, height) > 0, not {size}")
         out = []
-        with _torch_threads(self._threads), torch.inference_mode():
+        with torch_threads(self._threads), torch.inference_mode():
             for f1, f2 in pairs:
                 out.append(self._match(f1, f2, size1, size2))
         return out

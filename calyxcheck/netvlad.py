@@ -49,14 +49,15 @@ import argparse
 import logging
 import os
 import re
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from .learned import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -257,20 +258,6 @@ def _select_device(device: str) -> torch.device:
     elif dev.type != "cpu":
         raise ValueError(f"device {device!r} is not supported (use 'auto', 'cpu' or 'cuda')")
     return dev
-
-
-@contextmanager
-def _torch_threads(n: int) -> Iterator[None]:
-    """torch's CPU thread count set to ``n`` (> 0; 0 leaves it) for the block, restored after."""
-    old = torch.get_num_threads()
-    change = n > 0 and n != old
-    if change:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if change:
-            torch.set_num_threads(old)
 
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -543,7 +530,7 @@ class NetVLADDescriptor:
         self.resize_px = None if resize_px is None else int(resize_px)
         self.batch_size = int(batch_size)
         self.num_threads = int(num_threads)
-        with _torch_threads(self.num_threads):
+        with torch_threads(self.num_threads):
             self.model = _cached_model(self.path, self.device)
         self.dim = self.model.output_dim
         self._mean = torch.tensor(IMAGENET_MEAN, device=self.device).view(3, 1, 1)
@@ -604,7 +591,7 @@ class NetVLADDescriptor:
         by_shape: dict[tuple[int, ...], list[int]] = {}
         for i, g in enumerate(greys):
             by_shape.setdefault(g.shape, []).append(i)
-        with _torch_threads(self.num_threads), torch.inference_mode():
+        with torch_threads(self.num_threads), torch.inference_mode():
             for idx in by_shape.values():
                 for s in range(0, len(idx), self.batch_size):
                     chunk = idx[s:s + self.batch_size]

@@ -8,6 +8,7 @@ import hashlib
 import cv2
 import numpy as np
 import pytest
+from test_reconstruction import _angle_deg, _transit_pairs
 
 from calyxcheck import learned
 from calyxcheck.camera import Camera
@@ -60,22 +61,6 @@ def _grey(scene, tr, i) -> np.ndarray:
     fr = render_frame(scene, CAM, tr.R[i], tr.t[i], np.random.default_rng(i),
                       prev_pose=(tr.R[i - 1], tr.t[i - 1]))
     return cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY)
-
-
-def _angle_deg(R) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
-def _transit_pairs(tr, gap: int, n: int) -> list[int]:
-    """Frames i where the camera translates >= 1.5 mm and turns < 10° by frame i + gap (the
-    rotation-dominated sweeps inside cups leave the essential matrix ill-posed)."""
-    c = tr.position_mm
-    ok = []
-    for i in range(50, tr.n_frames - gap - 1, 7):
-        turn = np.degrees(np.arccos(np.clip(tr.R[i, 2] @ tr.R[i + gap, 2], -1, 1)))
-        if np.linalg.norm(c[i + gap] - c[i]) >= 1.5 and turn < 10:
-            ok.append(i)
-    return [ok[k] for k in np.linspace(0, len(ok) - 1, n).astype(int)]
 
 
 def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):
