@@ -461,7 +461,7 @@ def test_missing_annotation_file_skips_the_evaluation(tmp_path):
     ({"visitation": {"vs_thd": 1.5}}, "['visitation']['vs_thd']",
      "1.5 is not valid under any of the given schemas"),
     ({"reconstruct": {"features": {"type": "orb"}}}, "['reconstruct']['features']['type']",
-     "'orb' is not one of ['sift']"),
+     "'orb' is not one of ['sift', 'aliked']"),
 ])
 def test_config_out_of_schema_stops_before_any_job(tmp_path, extra, key, why):
     make_cohort(tmp_path, extra_config=extra)
@@ -476,4 +476,4 @@ def test_unknown_localize_feature_type_is_rejected_by_the_schema(tmp_path):
     make_cohort(tmp_path, extra_config={"localize": {"features": {"type": "orb"}}})
     rc, text = dry_run(tmp_path)
     assert rc != 0, text
-    assert "'orb' is not one of ['sift']" in text, text
+    assert "'orb' is not one of ['sift', 'aliked']" in text, text

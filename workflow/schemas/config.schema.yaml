@@ -11,8 +11,8 @@ $defs:
   features:
     description: >-
       Local features and matcher (calyxcheck.features). Keys not given take the library's
-      defaults; max_keypoints defaults to 1500 for SIFT and 1024 for ALIKED.
-    type: object
+      defaults; max_keypoints defaults to 1500 for SIFT and 1024 for ALIKED. (No `type` here:
+      each use says object, or object or null.)
     additionalProperties: false
     properties:
       type:
@@ -258,6 +258,7 @@ properties:
           Local features of the reference frames (and, unless localize.features says
           otherwise, of the query frames). The top-level `features` / `matcher` keys, when not
           null, override `type` / `matcher` here.
+        type: object
         $ref: "#/$defs/features"
         default: {}
       min_flow_px:
@@ -463,9 +464,8 @@ properties:
         description: >-
           Extractor settings (the keys of reconstruct.features); null uses those the reference
           model was built with. The feature type cannot differ from the reference's.
-        anyOf:
-          - type: "null"
-          - $ref: "#/$defs/features"
+        type: [object, "null"]
+        $ref: "#/$defs/features"
         default: null
       min_sharpness_rel:
         description: Frames below this share of the video's median sharpness are `blurred`.
