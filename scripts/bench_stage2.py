@@ -43,7 +43,7 @@ def _phantom(video: str) -> str:
     return video.split("_", 1)[0]
 
 
-def _frames(frames_dir: Path, width: int | None, cut_rel: float):
+def _frames(frames_dir: Path, width: int | None, cut_rel: float, max_frames: int | None = None):
     """(list of (frame, t_s, grey or None), mask (h, w) uint8 before erosion)."""
     table = pq.read_table(frames_dir / "frames.parquet")
     mask = cv2.imread(str(frames_dir / "mask.png"), cv2.IMREAD_GRAYSCALE)
@@ -54,8 +54,8 @@ def _frames(frames_dir: Path, width: int | None, cut_rel: float):
     sharp = table["sharpness"].to_numpy().astype(float)
     cut = cut_rel * float(np.median(sharp)) if len(sharp) else 0.0
     out = []
-    for f, t_s, name, s in zip(table["frame"].to_numpy(), table["t_s"].to_numpy(),
-                               table["file"].to_pylist(), sharp):
+    for f, t_s, name, s in list(zip(table["frame"].to_numpy(), table["t_s"].to_numpy(),
+                                    table["file"].to_pylist(), sharp))[:max_frames]:
         if s < cut:
             out.append((int(f), float(t_s), None))
             continue
@@ -67,7 +67,7 @@ def _frames(frames_dir: Path, width: int | None, cut_rel: float):
 
 
 def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: int,
-              width: int | None, gt_dir: Path | None, cache: dict) -> dict:
+              width: int | None, gt_dir: Path | None, cache: dict, max_frames: int | None = None) -> dict:
     ref = results / "reference" / _phantom(video)
     if ref not in cache:
         cache[ref] = (ReferenceIndex.from_dir(ref, conf),
@@ -75,7 +75,7 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
                       mesh_inside(ref / "ct_mesh.ply"),
                       pq.read_table(ref / "calyces.parquet"))
     index, mesh, inside, calyces = cache[ref]
-    frames, raw_mask = _frames(results / "frames" / video, width, conf["min_sharpness_rel"])
+    frames, raw_mask = _frames(results / "frames" / video, width, conf["min_sharpness_rel"], max_frames)
     h, w = raw_mask.shape
     camera = Camera.load(intrinsics)
     if (camera.width, camera.height) != (w, h):
@@ -121,6 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="cores for one video (the rule's threads)")
     ap.add_argument("--width", type=int, default=None, help="upscale query frames to this width (px)")
     ap.add_argument("--repeat", type=int, default=1, help="repeats; medians are printed")
+    ap.add_argument("--max-frames", type=int, default=None,
+                    help="only the first N frames of each video (for slow configurations)")
     args = ap.parse_args(argv)
 
     results = args.results
@@ -138,7 +140,7 @@ def main(argv=None) -> int:
     for r in range(args.repeat):
         for v in videos:
             rows[v].append(run_video(results, v, intr, conf, args.threads, args.width,
-                                     args.ground_truth, cache))
+                                     args.ground_truth, cache, args.max_frames))
             print(f"# repeat {r + 1}/{args.repeat} {v}: {rows[v][-1]['localize_ms']:.1f} ms/frame "
                   "localize", file=sys.stderr)
 
