@@ -182,6 +182,18 @@ def select_device(device: str = "auto") -> torch.device:
     return dev
 
 
+def per_image_masks(masks: Sequence[np.ndarray | None] | np.ndarray | None,
+                    n: int) -> list[np.ndarray | None]:
+    """A batch call's ``masks`` -- None, one (h, w) mask for all ``n`` images, or one mask (or
+    None) per image -- as a list of ``n``; a list of another length is a ValueError."""
+    if masks is None or isinstance(masks, np.ndarray):
+        return [masks] * n
+    out = list(masks)
+    if len(out) != n:
+        raise ValueError(f"{n} images but {len(out)} masks")
+    return out
+
+
 @contextmanager
 def torch_threads(n: int) -> Iterator[None]:
     """torch's CPU thread count set to ``n`` (> 0) for the block, restored after."""
@@ -280,12 +292,7 @@ class AlikedExtractor:
         ~190 ms in 8s, ~330 ms in 16s), so use ``batch_size`` 1 there.
         """
         n = len(greys)
-        if masks is None or isinstance(masks, np.ndarray):
-            mask_list: list[np.ndarray | None] = [masks] * n
-        else:
-            mask_list = list(masks)
-            if len(mask_list) != n:
-                raise ValueError(f"{n} images but {len(mask_list)} masks")
+        mask_list = per_image_masks(masks, n)
         for g, m in zip(greys, mask_list):
             if g.ndim != 2 or g.dtype != np.uint8:
                 raise ValueError(f"expected an (h, w) uint8 grey image, got {g.shape} {g.dtype}")

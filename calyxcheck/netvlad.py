@@ -57,7 +57,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .learned import torch_threads
+from .learned import per_image_masks, torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -572,12 +572,7 @@ class NetVLADDescriptor:
             :meth:`__call__` gives for that image.
         """
         n = len(greys)
-        if mask is None or isinstance(mask, np.ndarray):
-            masks: list[np.ndarray | None] = [mask] * n
-        else:
-            masks = list(mask)
-            if len(masks) != n:
-                raise ValueError(f"{n} images but {len(masks)} masks")
+        masks = per_image_masks(mask, n)
         for g, m in zip(greys, masks, strict=True):
             if not isinstance(g, np.ndarray) or g.ndim != 2 or g.dtype != np.uint8:
                 raise ValueError(f"expected an (h, w) uint8 grey image, got "

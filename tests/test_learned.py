@@ -8,16 +8,12 @@ import hashlib
 import cv2
 import numpy as np
 import pytest
-from test_reconstruction import _angle_deg, _transit_pairs
+from test_reconstruction import _angle_deg, _transit_pairs, world  # noqa: F401 -- fixture
 
 from calyxcheck import learned
 from calyxcheck.camera import Camera
 from calyxcheck.features import Features, verify_pair
-from calyxcheck.synth.anatomy import AnatomyParams
-from calyxcheck.synth.phantom import build_phantom
-from calyxcheck.synth.render import Scene, render_frame
-from calyxcheck.synth.texture import WallTexture
-from calyxcheck.synth.trajectory import generate_trajectory
+from calyxcheck.synth.render import render_frame
 
 CAM = Camera.endoscope(256)
 SIZE = (CAM.width, CAM.height)
@@ -29,15 +25,6 @@ def _weights_or_skip() -> None:
             learned.weights_path(name)
     except learned.LearnedFeaturesUnavailable as exc:
         pytest.skip(str(exc))
-
-
-@pytest.fixture(scope="module")
-def world():
-    ph = build_phantom(11, AnatomyParams(n_minor=(4, 4), n_major=(2, 2)))
-    lo, hi = ph.anatomy.bbox()
-    scene = Scene(ph.wall, ph.stones, WallTexture.bake(11, lo, hi))
-    tr = generate_trajectory(ph, "reference", np.random.default_rng(11), speed_scale=1.0)
-    return scene, tr
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +50,7 @@ def _grey(scene, tr, i) -> np.ndarray:
     return cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY)
 
 
-def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):
+def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):  # noqa: F811 -- the imported fixture
     """Four transit pairs 6 frames apart (~1.8 mm baseline), the pairs the SIFT test uses.
 
     Measured (kornia 0.9.2, torch 2.13 CPU): rotation error 0.28-0.98°, translation direction
@@ -71,7 +58,7 @@ def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):
     1.0-2.9°, 41-93 inliers). Over 30 such pairs the median errors are 0.49° and 1.8° (SIFT
     1.35° and 5.9°). Tolerances: 2° rotation, 8° direction, 100 inliers.
     """
-    scene, tr = world
+    _, scene, tr = world
     errors = []
     for i in _transit_pairs(tr, 6, 4):
         j = i + 6
@@ -90,8 +77,8 @@ def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):
     assert max(e[2] for e in errors) < 8.0, errors
 
 
-def test_features_follow_the_interface_and_the_mask(world, mask, extractor):
-    scene, tr = world
+def test_features_follow_the_interface_and_the_mask(world, mask, extractor):  # noqa: F811 -- the imported fixture
+    _, scene, tr = world
     grey = _grey(scene, tr, 300)
     full = extractor(grey)
     # a mask with its left half and a central square also forbidden
@@ -116,8 +103,8 @@ def test_features_follow_the_interface_and_the_mask(world, mask, extractor):
     np.testing.assert_array_equal(few.keypoints, f.keypoints[:100])
 
 
-def test_batch_equals_single_images(world, mask, extractor):
-    scene, tr = world
+def test_batch_equals_single_images(world, mask, extractor):  # noqa: F811 -- the imported fixture
+    _, scene, tr = world
     greys = [_grey(scene, tr, i) for i in (400, 404, 408)]
     batched = learned.AlikedExtractor({"device": "cpu", "batch_size": 2}).extract_batch(greys, mask)
     for g, b in zip(greys, batched):
