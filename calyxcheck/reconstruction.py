@@ -65,7 +65,11 @@ DEFAULT_CONF = {
     # infundibula (close, bright wall, short tracks); 15 / 0.1 keep it in one piece.
     "abs_pose_min_inliers": 15,
     "abs_pose_min_inlier_ratio": 0.1,
-    "ba_global_ratio": 1.1,         # global BA after the model grew by this factor (COLMAP: 1.1)
+    "ba_global_ratio": 1.25,        # global BA after the model grew by this factor (COLMAP: 1.1)
+    # Ceres stops a bundle adjustment when the cost changes by less than this share per step
+    # (COLMAP: 0, i.e. always to the iteration limit) -- global BA was 3/4 of the mapping time.
+    "ba_function_tolerance": 1e-5,
+    "ba_global_max_iterations": 30,  # per global bundle adjustment (COLMAP: the solver default)
     "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model
     "seed": 0,
     "num_threads": -1,              # COLMAP threads (-1: all cores)
@@ -395,6 +399,9 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict) -> di
     opts.mapper.abs_pose_min_inlier_ratio = float(conf["abs_pose_min_inlier_ratio"])
     opts.ba_global_frames_ratio = float(conf["ba_global_ratio"])
     opts.ba_global_points_ratio = float(conf["ba_global_ratio"])
+    opts.ba_global_function_tolerance = float(conf["ba_function_tolerance"])
+    opts.ba_local_function_tolerance = float(conf["ba_function_tolerance"])
+    opts.ba_global_max_num_iterations = int(conf["ba_global_max_iterations"])
     opts.num_threads = int(conf["num_threads"])
     return pycolmap.incremental_mapping(db_path, image_root, out, opts)
 

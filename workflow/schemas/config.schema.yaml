@@ -356,7 +356,22 @@ properties:
           factor (COLMAP's default 1.1; larger is faster, with more drift between adjustments).
         type: number
         exclusiveMinimum: 1
-        default: 1.1
+        default: 1.25
+      ba_function_tolerance:
+        description: >-
+          Incremental mapper -- a bundle adjustment (global and local) stops when an iteration
+          changes the cost by less than this share (COLMAP's default 0 runs every adjustment to
+          its iteration limit; global adjustment was three quarters of the mapping time).
+        type: number
+        minimum: 0
+        default: 1.0e-5
+      ba_global_max_iterations:
+        description: >-
+          Incremental mapper -- iteration limit of each global bundle adjustment (COLMAP leaves
+          it to the solver).
+        type: integer
+        minimum: 1
+        default: 30
       min_registered_fraction:
         description: The job fails when the largest model holds fewer keyframes than this share.
         type: number
