@@ -17,7 +17,8 @@ into the CT frame, with its ``database.db`` and ``keyframes.parquet``) is loaded
 4. the 2D--3D correspondences of the surviving candidates' inlier matches (one 3D point per
    query keypoint, by vote), and PnP with LO-RANSAC and refinement, the calibrated camera held
    fixed (``pycolmap.estimate_and_refine_absolute_pose``); accepted with at least
-   ``min_pnp_inliers`` inliers;
+   ``min_pnp_inliers`` inliers that are at least ``min_pnp_inlier_ratio`` of the
+   correspondences;
 5. spatio-temporal filters (pure functions, :func:`outside_mesh` and :func:`too_fast`): a camera
    centre outside the CT lumen is rejected, and so is a pose farther from the last accepted one
    than ``max_speed_mm_s * dt + floor_mm`` (the paper's 135 mm/s).
@@ -114,6 +115,10 @@ DEFAULT_CONF = {
     "essential_method": "fast",  # OpenCV robust estimator of that filter (_ESSENTIAL_METHODS)
     "pnp_max_error_px": 4.0,     # PnP RANSAC reprojection threshold, px at 256 px image width
     "min_pnp_inliers": 20,       # PnP inliers to accept a pose
+    # ... and inliers / 2D-3D correspondences. Off: the 4 gross poses of tiny seed 0 (0.65-0.69)
+    # overlap correct demo poses (seed 2: 0.5th percentile 0.72, lowest 0.59), and the demo
+    # seeds have no gross pose to remove.
+    "min_pnp_inlier_ratio": 0.0,
     "max_speed_mm_s": 135.0,     # speed filter: the paper's maximum scope-tip speed
     "floor_mm": 2.0,             # ... plus this distance, whatever the time step
     "max_gap_s": 0.5,            # main(): bridge gaps shorter than this (0: no bridging)
@@ -774,7 +779,7 @@ class _Localizer:
         if res is None:
             return _FrameResult("pnp_failed")
         n = int(res["num_inliers"])
-        if n < conf["min_pnp_inliers"]:
+        if n < conf["min_pnp_inliers"] or n < conf["min_pnp_inlier_ratio"] * len(qi):
             return _FrameResult("too_few_inliers", n_inliers=n)
         pose = res["cam_from_world"]
         R = np.asarray(pose.rotation.matrix(), np.float64)

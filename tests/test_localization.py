@@ -487,3 +487,23 @@ def test_main_writes_the_poses_of_a_frames_folder(world, reference, tmp_path):
     assert meta["n_frames"] == 4 and "index_s" in meta["timings_s"]
     with pytest.raises(LocalizationError, match="frames.parquet"):
         main(tmp_path / "nowhere", reference[0], tmp_path / "intrinsics.json", out)
+
+
+def test_pnp_inlier_ratio_gate_rejects_and_accepts(world, index, reference):
+    """``min_pnp_inlier_ratio`` rejects a pose whose PnP inliers are too small a share of its
+    2D-3D correspondences (``too_few_inliers``) and keeps the others: at 1.0 hardly any pose
+    of the query passes (every RANSAC leaves some correspondence out), at 0.0 every pose of the
+    default run does."""
+    ph, scene, _, expert = world
+    _, mask = reference
+    frames = [(i, i / FPS, cv2.cvtColor(_render(scene, expert, i, 1000), cv2.COLOR_BGR2GRAY))
+              for i in QUERY_FRAMES[:12]]
+    strict = localize_video(index, frames, CAM, mask, {"min_pnp_inlier_ratio": 1.0}, inside=ph.inside)
+    loose = localize_video(index, frames, CAM, mask, {"min_pnp_inlier_ratio": 0.0}, inside=ph.inside)
+    assert loose["localized"].to_numpy().mean() >= 0.9
+    s = strict.to_pandas()
+    assert s["localized"].mean() <= 0.25, s[["frame", "reason", "n_inliers"]]
+    rejected = s[~s["localized"] & loose["localized"].to_numpy()]
+    assert len(rejected) and (rejected["reason"] == "too_few_inliers").all()
+    # the count the gate saw is kept, as for the min_pnp_inliers gate
+    assert (rejected["n_inliers"] >= 20).all()

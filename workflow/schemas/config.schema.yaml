@@ -582,6 +582,16 @@ properties:
         type: integer
         minimum: 4
         default: 20
+      min_pnp_inlier_ratio:
+        description: >-
+          And the share of the 2D-3D correspondences those inliers must be (0 = off). The
+          gross poses seen so far (tiny seed 0, whose reference misses half the phantom) had
+          0.65-0.69; correct poses of demo seed 2 go as low as 0.59 (0.5th percentile 0.72), so
+          a gate at 0.7 would drop 0.4 % of correct poses there.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.0
       max_speed_mm_s:
         description: A pose farther from the last accepted one than this speed allows is rejected.
         type: number
