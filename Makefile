@@ -74,7 +74,7 @@ demo: $(STAMP) system-deps $(DEMO_DIR)/config.yaml
 	@test ! -f $(DEMO_OUT)/evaluation/summary.md || echo "evaluation:    $(DEMO_OUT)/evaluation/summary.md"
 
 test: $(STAMP) system-deps browser
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q --durations=12
 
 lint: $(STAMP)
 	$(BIN)/snakemake --lint --configfile $(DEMO_DIR)/config.yaml

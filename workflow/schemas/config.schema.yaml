@@ -662,8 +662,10 @@ properties:
         default: 0.1
       min_dwell_s:
         description: >-
-          Mode `dwell` also needs the calyx in view this long (s); 2.5 s is the middle of the
-          gap between glances (<= 2.07 s) and visits (>= 3.07 s) on the demo's ground truth.
+          Mode `dwell` also needs the calyx in view this long (s). 2.5 s was the middle of the
+          gap between glances (<= 2.07 s) and visits (>= 3.07 s) on the demo (seed 7); on demo
+          seed 2 glances reach 2.47 s and visits start at 2.80 s, so the margin on the glance
+          side is small. Calibrate on annotated videos of your own lab.
         type: number
         minimum: 0
         default: 2.5
