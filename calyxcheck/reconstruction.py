@@ -67,7 +67,8 @@ DEFAULT_CONF = {
     "abs_pose_min_inlier_ratio": 0.1,
     "ba_global_ratio": 1.25,        # global BA after the model grew by this factor (COLMAP: 1.1)
     # Ceres stops a bundle adjustment when the cost changes by less than this share per step
-    # (COLMAP: 0, i.e. always to the iteration limit) -- global BA was 3/4 of the mapping time.
+    # (COLMAP: 0, so only the iteration limit or the gradient stops it) -- global BA was 3/4
+    # of the mapping time.
     "ba_function_tolerance": 1e-5,
     "ba_global_max_iterations": 30,  # per global bundle adjustment (COLMAP: the solver default)
     "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model

@@ -492,8 +492,8 @@ def test_main_writes_the_poses_of_a_frames_folder(world, reference, tmp_path):
 def test_pnp_inlier_ratio_gate_rejects_and_accepts(world, index, reference):
     """``min_pnp_inlier_ratio`` rejects a pose whose PnP inliers are too small a share of its
     2D-3D correspondences (``too_few_inliers``) and keeps the others: at 1.0 hardly any pose
-    of the query passes (every RANSAC leaves some correspondence out), at 0.0 every pose of the
-    default run does."""
+    of the query passes (every RANSAC leaves some correspondence out), at 0.0 (the default) at
+    least 90 % of the frames are localized."""
     ph, scene, _, expert = world
     _, mask = reference
     frames = [(i, i / FPS, cv2.cvtColor(_render(scene, expert, i, 1000), cv2.COLOR_BGR2GRAY))
