@@ -360,8 +360,9 @@ properties:
       ba_function_tolerance:
         description: >-
           Incremental mapper -- a bundle adjustment (global and local) stops when an iteration
-          changes the cost by less than this share (COLMAP's default 0 runs every adjustment to
-          its iteration limit; global adjustment was three quarters of the mapping time).
+          changes the cost by less than this share (with COLMAP's default 0 only the iteration
+          limit or the gradient stops it; global adjustment was three quarters of the mapping
+          time).
         type: number
         minimum: 0
         default: 1.0e-5
@@ -665,7 +666,8 @@ properties:
           Mode `dwell` also needs the calyx in view this long (s). 2.5 s was the middle of the
           gap between glances (<= 2.07 s) and visits (>= 3.07 s) on the demo (seed 7); on demo
           seed 2 glances reach 2.47 s and visits start at 2.80 s, so the margin on the glance
-          side is small. Calibrate on annotated videos of your own lab.
+          side is small, and on seed 1 one glance stayed in view 3.6 s. Calibrate on annotated
+          videos of your own lab.
         type: number
         minimum: 0
         default: 2.5
