@@ -72,6 +72,16 @@ DEFAULT_CONF = {
     "ba_function_tolerance": 1e-5,
     "ba_global_max_iterations": 30,  # per global bundle adjustment (COLMAP: the solver default)
     "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model
+    # Scale collapse: the mapper can shrink a weakly attached part of the model to a point (demo
+    # seed 1, phantom A: 587 of 1427 keyframes, their points at ~1/5000 of the usual depth, a
+    # consistent miniature that no CT similarity can place). A registered image whose median
+    # point depth is below this share of the model's median (healthy models: >= 0.5) is
+    # collapsed; such images are deregistered and the mapper continues from the rest, at most
+    # `collapse_retries` times; whatever is still collapsed stays unregistered. (Seed 1: one
+    # continuation re-registered 559 of the 643 correctly, a second re-collapsed the other 84;
+    # without them the model registers to CT within 0.14 mm, with them 0.53 mm.)
+    "collapse_depth_ratio": 0.2,
+    "collapse_retries": 1,
     "seed": 0,
     "num_threads": -1,              # COLMAP threads (-1: all cores)
 }
@@ -306,6 +316,8 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
                                   f"{len(keyframes)} keyframes of {', '.join(dict.fromkeys(videos))} "
                                   f"({n_verified} verified pairs)")
     best = max(models.values(), key=lambda r: r.num_reg_images())
+    best, collapse = recover_collapse(best, db_path, frames_root, tmp, conf)
+    timings["mapping_s"] = time.perf_counter() - t
     sfm_dir = out_dir / "sfm"
     shutil.rmtree(sfm_dir, ignore_errors=True)
     sfm_dir.mkdir()
@@ -336,6 +348,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "registered_fraction": frac,
         "n_points": int(best.num_points3D()),
         "reprojection_px": float(best.compute_mean_reprojection_error()),
+        "collapse": collapse,
         "per_video_registered": {v: float(np.mean([n in registered for n, vv in zip(names, videos) if vv == v]))
                                  for v in dict.fromkeys(videos)},
         "retrieval": "vlad" if describe is None else "netvlad",
@@ -385,7 +398,88 @@ def _list_column(rows: np.ndarray) -> pa.Array:
     return pa.ListArray.from_arrays(offsets, pa.array(rows.ravel()))
 
 
-def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict) -> dict:
+def median_depths(rec) -> dict[int, float]:
+    """Image id -> median depth (model units, along the optical axis) of the 3D points the
+    image observes, for every registered image that observes at least one."""
+    out = {}
+    for iid, img in rec.images.items():
+        if not img.has_pose:
+            continue
+        xyz = np.array([rec.points3D[p.point3D_id].xyz for p in img.points2D if p.has_point3D()])
+        if len(xyz):
+            cfw = img.cam_from_world()
+            R, t = np.asarray(cfw.rotation.matrix()), np.asarray(cfw.translation)
+            out[iid] = float(np.median(xyz @ R[2] + t[2]))
+    return out
+
+
+def collapsed_images(rec, min_depth_ratio: float) -> list[int]:
+    """Ids of the registered images whose median point depth (:func:`median_depths`) is below
+    ``min_depth_ratio`` x the median over the model's images: parts the mapper shrank towards a
+    point. Images observing no point are not judged.
+
+    The reference is the model's median, so a collapse of more than half of the images is not
+    recognised as such (the model then is the miniature, consistent in itself)."""
+    depths = median_depths(rec)
+    if not depths:
+        return []
+    ref = float(np.median(list(depths.values())))
+    return sorted(i for i, d in depths.items() if not d >= min_depth_ratio * ref)
+
+
+def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dict):
+    """Deregister the collapsed images of ``rec`` (:func:`collapsed_images`) and let the mapper
+    continue from the rest, at most ``conf['collapse_retries']`` times; images still collapsed
+    after that are left unregistered. Returns the model (the input object when nothing
+    collapsed, else the largest continued model) and a summary: ``n_collapsed`` (first check),
+    ``rounds`` (continuations run), ``n_left_unregistered``. The global mapper cannot continue
+    a model: there the collapsed images are only deregistered.
+
+    Points that reproject worse than 4 px (COLMAP's filter bound) once the collapsed images are
+    gone are deleted before the mapper continues: the bundle adjustment had pulled the points
+    seen on both sides of the collapse between the two scales."""
+    import pycolmap
+
+    conf = make_conf(conf)
+    info = {"n_collapsed": 0, "rounds": 0, "n_left_unregistered": 0}
+    retries = int(conf["collapse_retries"]) if conf["mapper"] == "incremental" else 0
+    for rnd in range(retries + 1):
+        bad = collapsed_images(rec, float(conf["collapse_depth_ratio"]))
+        if rnd == 0:
+            info["n_collapsed"] = len(bad)
+        if not bad:
+            break
+        n_reg = rec.num_reg_images()
+        for iid in bad:
+            if rec.images[iid].has_pose:          # frames hold one image each here
+                rec.deregister_frame(rec.images[iid].frame_id)
+        rec.update_point_3d_errors()
+        for pid in [pid for pid, p in rec.points3D.items() if not p.error <= 4.0]:
+            rec.delete_point3D(pid)
+        if rnd == retries:
+            info["n_left_unregistered"] = len(bad)
+            log.warning("scale collapse: %d of %d registered keyframes still sit at a tiny depth; "
+                        "they are left unregistered", len(bad), n_reg)
+            break
+        log.warning("scale collapse: %d of %d registered keyframes sit at < %.2f x the model's "
+                    "median depth; deregistered, mapping continues from the other %d (round %d)",
+                    len(bad), n_reg, conf["collapse_depth_ratio"], rec.num_reg_images(), rnd + 1)
+        start, out = work / f"collapse_{rnd}_in", work / f"collapse_{rnd}"
+        for d in (start, out):
+            shutil.rmtree(d, ignore_errors=True)
+            d.mkdir(parents=True)
+        rec.write(start)
+        models = _map(pycolmap, db_path, image_root, out, conf, input_path=start)
+        info["rounds"] += 1
+        if models:
+            rec = max(models.values(), key=lambda r: r.num_reg_images())
+    return rec, info
+
+
+def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
+         input_path: Path | None = None) -> dict:
+    """COLMAP's mapper on the database -> {index: Reconstruction}; an incremental mapping
+    continues the model in ``input_path`` when given."""
     if conf["mapper"] == "global":
         opts = pycolmap.GlobalPipelineOptions()
         return pycolmap.global_mapping(db_path, image_root, out, opts)
@@ -404,6 +498,8 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict) -> di
     opts.ba_local_function_tolerance = float(conf["ba_function_tolerance"])
     opts.ba_global_max_num_iterations = int(conf["ba_global_max_iterations"])
     opts.num_threads = int(conf["num_threads"])
+    if input_path is not None:
+        return pycolmap.incremental_mapping(db_path, image_root, out, opts, input_path=input_path)
     return pycolmap.incremental_mapping(db_path, image_root, out, opts)
 
 

@@ -3,6 +3,8 @@ frames of a synthetic phantom with known poses."""
 
 from __future__ import annotations
 
+import shutil
+
 import cv2
 import numpy as np
 import pyarrow as pa
@@ -11,7 +13,14 @@ import pytest
 
 from calyxcheck.camera import Camera, camera_center
 from calyxcheck.features import make_extractor, match, verify_pair
-from calyxcheck.reconstruction import FrameSet, ReconstructionError, make_pairs, reconstruct
+from calyxcheck.reconstruction import (
+    FrameSet,
+    ReconstructionError,
+    collapsed_images,
+    make_pairs,
+    reconstruct,
+    recover_collapse,
+)
 from calyxcheck.registration import apply_similarity, umeyama
 from calyxcheck.retrieval import Vocabulary, top_k
 from calyxcheck.synth.anatomy import AnatomyParams
@@ -137,20 +146,21 @@ def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):
                     tmp_path / "frames" / name / "mask.png")
 
 
-def test_reference_sfm_recovers_the_trajectory(world, tmp_path):
-    """A stretch of a slow reference video: every keyframe registers and the camera centres,
-    aligned by a similarity, lie within 0.3 mm of the ground truth."""
-    _, scene, tr = world
-    frames = list(range(300, 420, 2))
-    fs = _write_video_frames(tmp_path, scene, tr, frames)
-    summary = reconstruct([fs], CAM, tmp_path / "frames", tmp_path / "ref",
-                          {"retrieval_k": 5, "min_flow_px": 0.0, "num_threads": 2})
-    assert summary["registered_fraction"] >= 0.9, summary
-    assert summary["reprojection_px"] < 1.0
-    import pycolmap
+TINY_REF_CONF = {"retrieval_k": 5, "min_flow_px": 0.0, "num_threads": 2}
 
-    rec = pycolmap.Reconstruction(tmp_path / "ref" / "sfm")
-    kf = {r["name"]: r["frame"] for r in pq.read_table(tmp_path / "ref" / "keyframes.parquet").to_pylist()}
+
+@pytest.fixture(scope="module")
+def tiny_ref(world, tmp_path_factory):
+    """A stretch of a slow reference video, reconstructed: (root folder, summary)."""
+    _, scene, tr = world
+    root = tmp_path_factory.mktemp("tiny_ref")
+    fs = _write_video_frames(root, scene, tr, list(range(300, 420, 2)))
+    return root, reconstruct([fs], CAM, root / "frames", root / "ref", TINY_REF_CONF)
+
+
+def _centre_errors(rec, keyframes_parquet, tr) -> np.ndarray:
+    """Camera centre errors (mm) of the registered images after a similarity fit to the truth."""
+    kf = {r["name"]: r["frame"] for r in pq.read_table(keyframes_parquet).to_pylist()}
     est, gt = [], []
     for img in rec.images.values():
         if img.has_pose:
@@ -159,7 +169,53 @@ def test_reference_sfm_recovers_the_trajectory(world, tmp_path):
             gt.append(camera_center(tr.R[f], tr.t[f]))
     est, gt = np.array(est), np.array(gt)
     T = umeyama(est, gt, with_scale=True)
-    err = np.linalg.norm(apply_similarity(T, est) - gt, axis=1)
+    return np.linalg.norm(apply_similarity(T, est) - gt, axis=1)
+
+
+def test_reference_sfm_recovers_the_trajectory(world, tiny_ref):
+    """Every keyframe registers, nothing is flagged as collapsed, and the camera centres,
+    aligned by a similarity, lie within 0.3 mm of the ground truth."""
+    import pycolmap
+
+    _, _, tr = world
+    root, summary = tiny_ref
+    assert summary["registered_fraction"] >= 0.9, summary
+    assert summary["reprojection_px"] < 1.0
+    assert summary["collapse"] == {"n_collapsed": 0, "rounds": 0, "n_left_unregistered": 0}
+    err = _centre_errors(pycolmap.Reconstruction(root / "ref" / "sfm"), root / "ref" / "keyframes.parquet", tr)
+    assert np.mean(err) < 0.3 and np.max(err) < 1.0, (np.mean(err), np.max(err))
+
+
+def test_a_collapsed_part_is_detected_and_mapped_again(world, tiny_ref, tmp_path):
+    """The last 20 keyframes and every point they see shrunk 1000x towards their centroid (what
+    the mapper did to 41 % of demo seed 1's phantom A): exactly those images are flagged, and
+    after deregistering them the continued mapping puts them back on the trajectory (same
+    0.3 mm tolerance as the healthy model)."""
+    import pycolmap
+
+    _, _, tr = world
+    root, summary = tiny_ref
+    rec = pycolmap.Reconstruction(root / "ref" / "sfm")
+    reg = sorted((img.name, iid) for iid, img in rec.images.items() if img.has_pose)
+    shrunk = {iid for _, iid in reg[-20:]}
+    centres = {iid: np.asarray(rec.images[iid].projection_center()) for iid in shrunk}
+    c0 = np.mean(list(centres.values()), axis=0)
+    for iid in shrunk:
+        img = rec.images[iid]
+        R = np.asarray(img.cam_from_world().rotation.matrix())
+        c = c0 + 1e-3 * (centres[iid] - c0)
+        img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+    for pid, p in rec.points3D.items():
+        if any(el.image_id in shrunk for el in p.track.elements):
+            p.xyz = c0 + 1e-3 * (np.asarray(p.xyz) - c0)
+    assert set(collapsed_images(rec, 0.2)) == shrunk
+
+    shutil.copy(root / "ref" / "database.db", tmp_path / "database.db")
+    fixed, info = recover_collapse(rec, tmp_path / "database.db", root / "frames", tmp_path, TINY_REF_CONF)
+    assert info["n_collapsed"] == 20 and info["rounds"] >= 1 and info["n_left_unregistered"] == 0, info
+    assert collapsed_images(fixed, 0.2) == []
+    assert fixed.num_reg_images() >= 0.9 * summary["n_keyframes"], fixed.num_reg_images()
+    err = _centre_errors(fixed, root / "ref" / "keyframes.parquet", tr)
     assert np.mean(err) < 0.3 and np.max(err) < 1.0, (np.mean(err), np.max(err))
 
 

@@ -379,6 +379,26 @@ properties:
         minimum: 0
         maximum: 1
         default: 0.5
+      collapse_depth_ratio:
+        description: >-
+          Scale collapse check after mapping -- a registered keyframe whose median point depth
+          is below this share of the model's median is collapsed (the mapper shrank part of
+          the model towards a point; healthy demo models have every keyframe at >= 0.5). Such
+          keyframes are deregistered and the mapper continues from the rest. 0 turns the check
+          off.
+        type: number
+        minimum: 0
+        exclusiveMaximum: 1
+        default: 0.2
+      collapse_retries:
+        description: >-
+          Continuations of the mapping after a scale collapse; keyframes still collapsed after
+          the last one stay unregistered (reconstruction.json, "collapse"). On demo seed 1
+          phantom A one continuation put 559 of 643 collapsed keyframes back; a second one
+          registered the other 84 collapsed again.
+        type: integer
+        minimum: 0
+        default: 1
       seed:
         description: Seed of the vocabulary and the mapper.
         type: integer
