@@ -205,7 +205,7 @@ def test_a_collapsed_part_is_detected_and_mapped_again(world, tiny_ref, tmp_path
         R = np.asarray(img.cam_from_world().rotation.matrix())
         c = c0 + 1e-3 * (centres[iid] - c0)
         img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
-    for pid, p in rec.points3D.items():
+    for p in rec.points3D.values():
         if any(el.image_id in shrunk for el in p.track.elements):
             p.xyz = c0 + 1e-3 * (np.asarray(p.xyz) - c0)
     assert set(collapsed_images(rec, 0.2)) == shrunk
