@@ -68,8 +68,11 @@ DEFAULT_CONF = {
     "ba_global_ratio": 1.25,        # global BA after the model grew by this factor (COLMAP: 1.1)
     # Ceres stops a bundle adjustment when the cost changes by less than this share per step
     # (COLMAP: 0, so only the iteration limit or the gradient stops it) -- global BA was 3/4
-    # of the mapping time.
-    "ba_function_tolerance": 1e-5,
+    # of the mapping time. The local BA keeps COLMAP's 0: stopped early at 1e-5 it let the
+    # mapper collapse 572-643 of demo seed 1 phantom A's 1431 keyframes to ~1/5000 scale (2 of
+    # 2 mappings); at 0 none collapsed.
+    "ba_global_function_tolerance": 1e-5,
+    "ba_local_function_tolerance": 0.0,
     "ba_global_max_iterations": 30,  # per global bundle adjustment (COLMAP: the solver default)
     "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model
     # Scale collapse: the mapper can shrink a weakly attached part of the model to a point (demo
@@ -494,8 +497,8 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
     opts.mapper.abs_pose_min_inlier_ratio = float(conf["abs_pose_min_inlier_ratio"])
     opts.ba_global_frames_ratio = float(conf["ba_global_ratio"])
     opts.ba_global_points_ratio = float(conf["ba_global_ratio"])
-    opts.ba_global_function_tolerance = float(conf["ba_function_tolerance"])
-    opts.ba_local_function_tolerance = float(conf["ba_function_tolerance"])
+    opts.ba_global_function_tolerance = float(conf["ba_global_function_tolerance"])
+    opts.ba_local_function_tolerance = float(conf["ba_local_function_tolerance"])
     opts.ba_global_max_num_iterations = int(conf["ba_global_max_iterations"])
     opts.num_threads = int(conf["num_threads"])
     if input_path is not None:

@@ -357,15 +357,22 @@ properties:
         type: number
         exclusiveMinimum: 1
         default: 1.25
-      ba_function_tolerance:
+      ba_global_function_tolerance:
         description: >-
-          Incremental mapper -- a bundle adjustment (global and local) stops when an iteration
-          changes the cost by less than this share (with COLMAP's default 0 only the iteration
-          limit or the gradient stops it; global adjustment was three quarters of the mapping
-          time).
+          Incremental mapper -- a global bundle adjustment stops when an iteration changes the
+          cost by less than this share (with COLMAP's default 0 only the iteration limit or
+          the gradient stops it; global adjustment was three quarters of the mapping time).
         type: number
         minimum: 0
         default: 1.0e-5
+      ba_local_function_tolerance:
+        description: >-
+          Incremental mapper -- the same for the local bundle adjustments. Keep COLMAP's 0: at
+          1e-5 the mapper collapsed part of a demo model to a point (2 of 2 mappings of demo
+          seed 1, phantom A; none at 0).
+        type: number
+        minimum: 0
+        default: 0.0
       ba_global_max_iterations:
         description: >-
           Incremental mapper -- iteration limit of each global bundle adjustment (COLMAP leaves
