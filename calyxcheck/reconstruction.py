@@ -461,8 +461,9 @@ def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dic
             rec.delete_point3D(pid)
         if rnd == retries:
             info["n_left_unregistered"] = len(bad)
-            log.warning("scale collapse: %d of %d registered keyframes still sit at a tiny depth; "
-                        "they are left unregistered", len(bad), n_reg)
+            log.warning("scale collapse: %d of %d registered keyframes still sit at < %.2f x the "
+                        "model's median depth; they are left unregistered", len(bad), n_reg,
+                        conf["collapse_depth_ratio"])
             break
         log.warning("scale collapse: %d of %d registered keyframes sit at < %.2f x the model's "
                     "median depth; deregistered, mapping continues from the other %d (round %d)",
