@@ -80,9 +80,8 @@ DEFAULT_CONF = {
     # consistent miniature that no CT similarity can place). A registered image whose median
     # point depth is below this share of the model's median (healthy models: >= 0.5) is
     # collapsed; such images are deregistered and the mapper continues from the rest, at most
-    # `collapse_retries` times; whatever is still collapsed stays unregistered. (Seed 1: one
-    # continuation re-registered 559 of the 643 correctly, a second re-collapsed the other 84;
-    # without them the model registers to CT within 0.14 mm, with them 0.53 mm.)
+    # `collapse_retries` times; whatever is still collapsed stays unregistered. Whether the
+    # continuation places them right is luck (environment-notes.md, "scale collapse").
     "collapse_depth_ratio": 0.2,
     "collapse_retries": 1,
     "seed": 0,
@@ -313,7 +312,6 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     models = _map(pycolmap, db_path, frames_root, tmp, conf)
-    timings["mapping_s"] = time.perf_counter() - t
     if not models:
         raise ReconstructionError(f"{out_dir}: COLMAP reconstructed no model from "
                                   f"{len(keyframes)} keyframes of {', '.join(dict.fromkeys(videos))} "
@@ -502,9 +500,7 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
     opts.ba_local_function_tolerance = float(conf["ba_local_function_tolerance"])
     opts.ba_global_max_num_iterations = int(conf["ba_global_max_iterations"])
     opts.num_threads = int(conf["num_threads"])
-    if input_path is not None:
-        return pycolmap.incremental_mapping(db_path, image_root, out, opts, input_path=input_path)
-    return pycolmap.incremental_mapping(db_path, image_root, out, opts)
+    return pycolmap.incremental_mapping(db_path, image_root, out, opts, input_path=input_path or "")
 
 
 def main(videos: list[str], tables: list[str], masks: list[str], image_dirs: list[str],
