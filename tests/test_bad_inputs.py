@@ -246,6 +246,7 @@ def test_missing_stage_input_stops_before_any_job_naming_it(tmp_path, missing, r
 class _FakeImage:
     def __init__(self, name: str, has_pose: bool):
         self.name, self.has_pose = name, has_pose
+        self.points2D = []          # no observations: the scale-collapse check judges nothing
 
 
 class _FakeModel:
