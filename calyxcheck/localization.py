@@ -21,13 +21,17 @@ into the CT frame, with its ``database.db`` and ``keyframes.parquet``) is loaded
    correspondences;
 5. spatio-temporal filters (pure functions, :func:`outside_mesh` and :func:`too_fast`): a camera
    centre outside the CT lumen is rejected, and so is a pose farther from the last accepted one
-   than ``max_speed_mm_s * dt + floor_mm`` (the paper's 135 mm/s).
+   than ``max_speed_mm_s * dt + floor_mm`` (the paper's 135 mm/s);
+6. once the whole video is localized, a filter that looks both ways (:func:`reject_islands`): a
+   short run of poses that jumps more than ``island_jump_mm`` away from the poses before it and
+   from those after it is rejected as ``isolated``. The speed filter alone cannot catch it: after
+   a gap of a second it allows 137 mm, more than a kidney.
 
 Every frame keeps a row: when a frame is not localized its pose is NaN and ``reason`` says at
 which step it failed. A failed frame never inherits a pose from a retrieved image (hloc's
 fallback): a wrong pose would mark calyces as seen that were not. Short gaps between two accepted
 poses can afterwards be bridged by interpolation (:func:`bridge_gaps`), marked
-``interpolated``.
+``interpolated``; :func:`finish_track` applies step 6 and the bridging in that order.
 
 Output schema (:data:`POSES_SCHEMA`), one row per query frame:
 ``frame`` int64, ``t_s`` float64, ``localized`` bool, ``reason`` string (null when localized;
@@ -83,10 +87,12 @@ __all__ = [
     "add_arguments",
     "bridge_gaps",
     "filter_poses",
+    "finish_track",
     "localize_video",
     "main",
     "mesh_inside",
     "outside_mesh",
+    "reject_islands",
     "run",
     "speed_limit_mm",
     "summarize",
@@ -121,6 +127,12 @@ DEFAULT_CONF = {
     "min_pnp_inlier_ratio": 0.0,
     "max_speed_mm_s": 135.0,     # speed filter: the paper's maximum scope-tip speed
     "floor_mm": 2.0,             # ... plus this distance, whatever the time step
+    # reject_islands(): a run of fewer than island_min_poses accepted poses that is more than
+    # island_jump_mm from its neighbours on both sides is rejected (island_min_poses 0: off).
+    # Over demo seeds 1 and 2 and tiny seed 0 (5521 poses) this removed all 5 poses > 10 mm off
+    # and 1 correct pose.
+    "island_jump_mm": 10.0,
+    "island_min_poses": 4,
     "max_gap_s": 0.5,            # main(): bridge gaps shorter than this (0: no bridging)
     "seed": 0,                   # vocabulary sampling, k-means and PnP RANSAC
 }
@@ -130,7 +142,7 @@ _ESSENTIAL_METHODS = {"magsac": cv2.USAC_MAGSAC, "fast": cv2.USAC_FAST,
                       "ransac": cv2.RANSAC}
 
 REASONS = ("blurred", "too_few_features", "no_retrieval_match", "pnp_failed", "too_few_inliers",
-           "outside_mesh", "too_fast")
+           "outside_mesh", "too_fast", "isolated")
 
 POSES_SCHEMA = pa.schema([
     ("frame", pa.int64()), ("t_s", pa.float64()), ("localized", pa.bool_()),
@@ -555,6 +567,43 @@ def filter_poses(table: pa.Table, inside: InsideFn | None = None, max_speed_mm_s
     return _table(cols, table.schema.metadata)
 
 
+def reject_islands(table: pa.Table, jump_mm: float = 10.0, min_poses: int = 4) -> pa.Table:
+    """Reject short runs of accepted poses that leave the trajectory and come back.
+
+    The accepted, not interpolated rows, in time order, are cut into runs wherever two
+    consecutive ones have camera centres more than ``jump_mm`` apart (at 15 poses per second
+    a correct track moves well under 1 mm from one pose to the next). A run of fewer than
+    ``min_poses`` rows with a run before it *and* a run after it -- a jump on both sides -- is
+    rejected with reason ``isolated`` (NaN pose, ``n_inliers`` kept). A short run at the start
+    or end of the video is kept: with a jump on one side only it cannot be told from a correct
+    relocalization. ``min_poses <= 1`` turns the filter off.
+
+    This catches what the speed filter cannot: after a gap of failed frames, a pose in a part
+    of the phantom the reference lacks can be matched to a similar-looking wall elsewhere, and
+    ``max_speed_mm_s * dt`` then allows any distance. Interpolated rows are left as they are,
+    so apply it before :func:`bridge_gaps`. Returns a new table, same rows and metadata.
+    """
+    cols = _columns(table)
+    order = np.argsort(cols["t_s"], kind="stable")
+    acc = np.array([i for i in order if cols["localized"][i] and not cols["interpolated"][i]],
+                   np.int64)
+    if min_poses <= 1 or len(acc) < 3:
+        return _table(cols, table.schema.metadata)
+    centres = camera_center(*qt_to_pose(np.stack([[cols[k][i] for k in _QT] for i in acc])))
+    cut = np.flatnonzero(np.linalg.norm(np.diff(centres, axis=0), axis=1) > jump_mm) + 1
+    bounds = np.r_[0, cut, len(acc)]
+    n = 0
+    for a, b in itertools.pairwise(bounds):
+        if 0 < a and b < len(acc) and b - a < min_poses:
+            for i in acc[a:b]:
+                _reject(cols, int(i), "isolated")
+            n += b - a
+    if n:
+        log.info("rejected %d isolated pose(s): runs of fewer than %d that jump > %.0f mm on "
+                 "both sides", n, min_poses, jump_mm)
+    return _table(cols, table.schema.metadata)
+
+
 # ---------------------------------------------------------------------- per frame
 @dataclass
 class _FrameResult:
@@ -965,6 +1014,19 @@ def bridge_gaps(table: pa.Table, max_gap_s: float = 0.5, max_speed_mm_s: float =
     return out
 
 
+def finish_track(table: pa.Table, conf: dict | None = None,
+                 inside: InsideFn | None = None) -> pa.Table:
+    """What follows :func:`localize_video` once the whole video is done: :func:`reject_islands`
+    (``island_jump_mm``, ``island_min_poses``), then :func:`bridge_gaps` when ``max_gap_s > 0``.
+    ``conf``: overrides of :data:`DEFAULT_CONF`; ``inside`` as for :func:`bridge_gaps`."""
+    conf = make_conf(conf)
+    table = reject_islands(table, conf["island_jump_mm"], conf["island_min_poses"])
+    if conf["max_gap_s"] > 0:
+        table = bridge_gaps(table, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
+                            inside=inside)
+    return table
+
+
 # ---------------------------------------------------------------------- table helpers
 def summarize(table: pa.Table) -> dict:
     """The ``localization`` summary of a poses table with its counts recomputed from the rows:
@@ -1122,9 +1184,7 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
              int((sharp < cut).sum()), cut)
     poses = localize_video(index, source(), camera, mask, conf, inside=inside, n_frames=len(frames),
                            workers=threads)
-    if conf["max_gap_s"] > 0:
-        poses = bridge_gaps(poses, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
-                            inside=inside)
+    poses = finish_track(poses, conf, inside)
     summary = summarize(poses)
     summary["timings_s"]["index_s"] = round(t_index, 3)
     summary["timings_s"]["wall_s"] = round(time.perf_counter() - t0, 3)

@@ -30,7 +30,7 @@ from calyxcheck.camera import Camera
 from calyxcheck.evaluation import ground_truth_errors
 from calyxcheck.localization import (
     ReferenceIndex,
-    bridge_gaps,
+    finish_track,
     localize_video,
     make_conf,
     mesh_inside,
@@ -86,9 +86,7 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     cv2.setNumThreads(1 if threads >= 2 else threads)
     t0 = time.perf_counter()
     poses = localize_video(index, frames, camera, feat_mask, conf, inside=inside, workers=threads)
-    if conf["max_gap_s"] > 0:
-        poses = bridge_gaps(poses, conf["max_gap_s"], conf["max_speed_mm_s"], conf["floor_mm"],
-                            inside=inside)
+    poses = finish_track(poses, conf, inside)
     t1 = time.perf_counter()
     vis = visibility_table(mesh, camera, raw_mask > 127, poses, None)
     t2 = time.perf_counter()

@@ -28,9 +28,11 @@ from calyxcheck.localization import (
     ReferenceIndex,
     bridge_gaps,
     filter_poses,
+    finish_track,
     localize_video,
     main,
     outside_mesh,
+    reject_islands,
     speed_limit_mm,
     too_fast,
 )
@@ -366,6 +368,66 @@ def test_speed_filter_bounds():
     assert too_fast(np.array([16.0, 0, 0]), 0.1, c0, 0.0)
     assert not too_fast(np.array([1.9, 0, 0]), 0.0, c0, 0.0)    # the floor
     assert not too_fast(np.array([1e3, 0, 0]), 0.1, None, None)  # nothing accepted yet
+
+
+def _moved(table, moves: dict[int, np.ndarray]):
+    """A copy of a poses table with the camera centres of rows ``k`` shifted by ``moves[k]`` mm
+    (rotation kept)."""
+    cols = {name: table[name].to_pylist() for name in table.column_names}
+    for k, d in moves.items():
+        R, t = qt_to_pose(np.array([cols[c][k] for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]))
+        c = camera_center(R[0], t[0]) + np.asarray(d, float)
+        for name, v in zip(("tx", "ty", "tz"), -R[0] @ c):
+            cols[name][k] = float(v)
+    return pa.table(cols, schema=POSES_SCHEMA)
+
+
+def test_island_filter_rejects_a_pose_that_leaves_the_track_and_comes_back(query_run):
+    table, _ = query_run
+    # the real track is one run: nothing is rejected
+    same = reject_islands(table)
+    assert same["reason"].equals(table["reason"]) and same["localized"].equals(table["localized"])
+    ok = np.flatnonzero(table["localized"].to_numpy())
+    k = int(ok[len(ok) // 2])
+    planted = _moved(table, {k: [0.0, 12.0, 0.0]})   # 12 mm off, its neighbours ~1.5 mm apart
+    out = reject_islands(planted)
+    reasons = out["reason"].to_pylist()
+    assert reasons[k] == "isolated" and not out["localized"].to_numpy()[k]
+    assert np.isnan(out["tx"].to_numpy()[k]) and out["n_inliers"].to_numpy()[k] > 0
+    assert out["localized"].to_numpy().sum() == len(ok) - 1
+    # 8 mm is within the jump bound: kept
+    assert reject_islands(_moved(table, {k: [0.0, 8.0, 0.0]}))["localized"].to_numpy()[k]
+
+
+def test_island_filter_keeps_long_runs_and_the_ends(world):
+    _, _, _, expert = world
+    frames = list(range(400, 520))
+    failed = {f: "pnp_failed" for f in [*range(424, 430), *range(431, 436), *range(460, 470),
+                                        *range(473, 480), *range(486, 490), *range(494, 500)]}
+    table = _gt_table(expert, frames, failed)
+    idx = {f: k for k, f in enumerate(frames)}
+    off = np.array([0.0, 0.0, 20.0])
+    moves = {idx[f]: off for f in [400, 401,            # a short run at the start: kept
+                                   430,                 # one pose out and back: rejected
+                                   470, 471, 472,       # three together, out and back: rejected
+                                   490, 491, 492, 493]}  # four together: kept
+    out = reject_islands(_moved(table, moves))
+    rejected = [f for f, r in zip(frames, out["reason"].to_pylist()) if r == "isolated"]
+    assert rejected == [430, 470, 471, 472]
+    assert out["localized"].to_numpy().sum() == len(frames) - len(failed) - 4
+    assert reject_islands(_moved(table, moves), min_poses=0)["reason"].equals(table["reason"])
+    # with min_poses 5 the run of four goes too
+    assert sum(r == "isolated" for r in reject_islands(_moved(table, moves), min_poses=5)[
+        "reason"].to_pylist()) == 8
+
+    # finish_track rejects before it bridges: the gaps on either side of 430 (0.23 and 0.2 s;
+    # its 20 mm are within the speed limit) are not bridged to it, but 423 -> 436 (0.43 s) is
+    done = finish_track(_moved(table, moves), {"max_gap_s": 0.5})
+    rows = {r["frame"]: r for r in done.to_pylist()}
+    assert rows[430]["interpolated"] and rows[425]["interpolated"] and rows[433]["interpolated"]
+    _ok, R, t = _poses(done)
+    # on the true path (linear interpolation over 0.43 s of a curve: ~1.5 mm), not 20 mm off
+    assert np.linalg.norm(camera_center(R[idx[430]], t[idx[430]]) - expert.position_mm[430]) < 3.0
 
 
 # ---------------------------------------------------------------------- gap bridging

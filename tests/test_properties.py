@@ -47,6 +47,7 @@ from calyxcheck.localization import (
     bridge_gaps,
     filter_poses,
     mesh_inside,
+    reject_islands,
     speed_limit_mm,
 )
 from calyxcheck.sheets import (
@@ -662,6 +663,42 @@ def test_looser_thresholds_first_change_is_a_gain(inside, table, th, more_speed,
             break
     if "too_fast" not in rs:
         assert "too_fast" not in rl and (a_s == a_l).all()
+
+
+def _runs(table: pa.Table, jump_mm: float) -> list[list[int]]:
+    """Row indices of the accepted, not interpolated rows in time order, cut where consecutive
+    camera centres are more than ``jump_mm`` apart."""
+    rows = _rows(table)
+    runs: list[list[int]] = []
+    last = None
+    for i in _time_order(table):
+        if not rows[i]["localized"] or rows[i]["interpolated"]:
+            continue
+        c = _centre(rows[i])
+        if last is None or np.linalg.norm(c - last) > jump_mm:
+            runs.append([])
+        runs[-1].append(int(i))
+        last = c
+    return runs
+
+
+@SOME
+@given(pose_tables(with_interpolated=True, shuffle=True), st.floats(1.0, 15.0), st.integers(0, 5))
+def test_island_filter_only_removes_and_leaves_no_short_run_inside(table, jump_mm, min_poses):
+    """reject_islands only turns accepted rows into ``isolated`` ones; afterwards no run shorter
+    than ``min_poses`` is left except the first and the last, so a second pass changes nothing."""
+    out = reject_islands(table, jump_mm, min_poses)
+    assert out.schema.equals(POSES_SCHEMA, check_metadata=False)
+    for a, b in zip(_rows(table), _rows(out)):
+        if not _same_row(a, b):
+            assert a["localized"] and not a["interpolated"] and min_poses > 1
+            assert not b["localized"] and b["reason"] == "isolated"
+            assert all(math.isnan(b[c]) for c in QT) and b["n_inliers"] == a["n_inliers"]
+    runs = _runs(out, jump_mm)
+    if min_poses > 1:
+        assert all(len(r) >= min_poses for r in runs[1:-1])
+    again = reject_islands(out, jump_mm, min_poses)
+    assert all(_same_row(a, b) for a, b in zip(_rows(out), _rows(again)))
 
 
 def _line_table(t, x):

@@ -630,6 +630,22 @@ properties:
         type: number
         minimum: 0
         default: 2.0
+      island_jump_mm:
+        description: >-
+          The accepted poses of a video are cut into runs wherever consecutive camera centres
+          are farther apart than this (mm); see island_min_poses.
+        type: number
+        exclusiveMinimum: 0
+        default: 10.0
+      island_min_poses:
+        description: >-
+          A run of fewer accepted poses than this with a jump on both sides is rejected as
+          'isolated' (it left the trajectory and came back, which the speed filter allows after
+          a gap). 0 or 1 turns the filter off. Over demo seeds 1 and 2 and tiny seed 0 (5521
+          poses) the default removed all 5 poses more than 10 mm off and 1 correct pose.
+        type: integer
+        minimum: 0
+        default: 4
       max_gap_s:
         description: Bridge gaps shorter than this (s) by interpolation; 0 turns bridging off.
         type: number
