@@ -484,6 +484,15 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
     continues the model in ``input_path`` when given."""
     if conf["mapper"] == "global":
         opts = pycolmap.GlobalPipelineOptions()
+        opts.num_threads = int(conf["num_threads"])
+        opts.random_seed = int(conf["seed"])
+        opts.min_model_size = 10
+        # the calibrated intrinsics are held fixed, as in the incremental mapper (the global
+        # mapper's bundle adjustment refines focal length and distortion by default)
+        ba = opts.mapper.bundle_adjustment
+        ba.refine_focal_length = False
+        ba.refine_principal_point = False
+        ba.refine_extra_params = False
         return pycolmap.global_mapping(db_path, image_root, out, opts)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.ba_refine_focal_length = False
