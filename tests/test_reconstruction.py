@@ -219,6 +219,30 @@ def test_a_collapsed_part_is_detected_and_mapped_again(world, tiny_ref, tmp_path
     assert np.mean(err) < 0.3 and np.max(err) < 1.0, (np.mean(err), np.max(err))
 
 
+def test_the_global_mapper_holds_the_calibrated_intrinsics(world, tiny_ref, tmp_path):
+    """``mapper: global`` on the tiny reference's database: one model whose camera keeps the
+    calibrated parameters exactly (its bundle adjustment refines focal length and distortion
+    unless told not to), and cameras within 0.5 mm of the truth after a similarity fit on this
+    short stretch."""
+    import pycolmap
+
+    from calyxcheck.reconstruction import _map, make_conf
+
+    _, _, tr = world
+    root, summary = tiny_ref
+    calibrated = pycolmap.Reconstruction(root / "ref" / "sfm").cameras
+    shutil.copy(root / "ref" / "database.db", tmp_path / "database.db")
+    (tmp_path / "out").mkdir()
+    models = _map(pycolmap, tmp_path / "database.db", root / "frames", tmp_path / "out",
+                  make_conf(dict(TINY_REF_CONF, mapper="global")))
+    rec = max(models.values(), key=lambda r: r.num_reg_images())
+    assert rec.num_reg_images() >= 0.9 * summary["n_keyframes"], rec.num_reg_images()
+    for cid, cam in rec.cameras.items():
+        np.testing.assert_array_equal(cam.params, calibrated[cid].params)
+    err = _centre_errors(rec, root / "ref" / "keyframes.parquet", tr)
+    assert np.mean(err) < 0.5, np.mean(err)
+
+
 def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
     _, scene, tr = world
     # two unrelated stretches of video: at most one of them can be in the largest model
