@@ -711,6 +711,8 @@ def report_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.P
     rule = f"score > {float(conf['vs_thd']):g}"
     if conf.get("mode") == "dwell":
         rule += f" and in view >= {float(conf['min_dwell_s']):g} s"
+    elif conf.get("mode") == "inside":
+        rule += f" and scope inside >= {float(conf['min_inside_s']):g} s"
     subtitle = (f"visited: {rule}   |   {int(loc.sum())} of {len(loc)} frames localized "
                 f"({int(interp.sum())} interpolated)")
     image = video_report(index, poses, visitation, visibility, title=title, subtitle=subtitle,

@@ -30,8 +30,12 @@ Output ``visibility/{video}.parquet``
 One row per localized frame and calyx with at least one seen vertex (see
 :data:`VISIBILITY_SCHEMA`): ``frame`` (int64), ``t_s`` (float64), ``calyx_id`` (int32),
 ``n_seen`` (int32), ``vertices`` (list<int32>, the calyx's seen vertex ids, ascending),
-``interpolated`` (bool). A localized frame that saw no calyx has no row; the poses table says
-which frames were localized. Schema metadata (JSON values): ``conf``, ``camera``,
+``interpolated`` (bool), ``camera_inside`` (bool): the scope tip is *inside* this calyx, i.e.
+of ``surround_rays`` rays cast from the camera centre in all directions, more first hit this
+calyx's wall than any other calyx's, and more than ``min_surround_share`` of them (:meth:`MeshIndex.enclosing_calyx`). A frame whose camera
+is inside a calyx it saw nothing of still gets that calyx's row (``n_seen`` 0). A localized
+frame that saw no calyx and is in none has no row; the poses table says which frames were
+localized. Schema metadata (JSON values): ``conf``, ``camera``,
 ``n_frames``, ``n_localized``, ``n_outside`` (localized poses whose camera centre is outside the
 lumen), ``poses`` (file name), ``mesh`` (file name), ``n_mesh_vertices``.
 
@@ -84,6 +88,10 @@ DEFAULT_CONF = {
     "grid_step_px": 4,          # one ray every this many pixels in x and y, inside the mask
     "max_view_depth_mm": 30.0,  # hits farther along the ray than this are not seen (light reach)
     "mark": "triangle",         # "triangle": the hit triangle's corners; "nearest": its nearest corner
+    # camera_inside: rays from the camera centre in all directions (a Fibonacci sphere); the
+    # camera is inside the calyx whose wall most of them, and more than this share, hit first
+    "surround_rays": 64,
+    "min_surround_share": 0.4,
 }
 
 # Column -> arrow type of the poses contract (stage 'localize').
@@ -98,6 +106,7 @@ _QT = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"]
 VISIBILITY_SCHEMA = pa.schema([
     ("frame", pa.int64()), ("t_s", pa.float64()), ("calyx_id", pa.int32()),
     ("n_seen", pa.int32()), ("vertices", pa.list_(pa.int32())), ("interpolated", pa.bool_()),
+    ("camera_inside", pa.bool_()),
 ])
 
 # Fixed, non-axis-aligned directions of the inside test (a marching-cubes mesh has many faces
@@ -298,6 +307,45 @@ class MeshIndex:
         leaving = np.zeros(len(face), bool)
         leaving[hit] = np.einsum("ij,ij->i", self.face_normals[face[hit]], dirs[hit]) > 0
         return leaving.reshape(n, len(_INSIDE_DIRS)).sum(axis=1) >= 2
+
+    def enclosing_calyx(self, points: np.ndarray, n_rays: int = 64,
+                        min_share: float = 0.4) -> np.ndarray:
+        """The calyx each point is inside, as a scope tip would be: of ``n_rays`` rays from the
+        point in all directions (a Fibonacci sphere, the same for every point), the calyx
+        whose wall most of them hit first (the label of the hit triangle's corner nearest the
+        hit), if that is more than ``min_share`` of the rays. Not a strict majority: from
+        inside a shallow cup with a wide mouth, many rays leave through the mouth.
+
+        Parameters
+        ----------
+        points : (n, 3) float
+            Positions, mm, CT frame (camera centres).
+
+        Returns
+        -------
+        (n,) int32
+            Calyx id (one of ``calyx_ids``), or -1: in the pelvis, a major calyx, the ureter,
+            or at a calyx's mouth, where no calyx holds most of the surrounding wall.
+        """
+        points = np.atleast_2d(np.asarray(points, np.float64))
+        n = len(points)
+        out = np.full(n, -1, np.int32)
+        if n == 0 or len(self.calyx_ids) == 0:
+            return out
+        k = np.arange(int(n_rays)) + 0.5
+        polar, azimuth = np.arccos(1.0 - 2.0 * k / n_rays), np.pi * (1.0 + 5.0 ** 0.5) * k
+        dirs = np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar),
+                         np.cos(polar)], axis=1)
+        face, bary, _ = self.intersect(np.repeat(points, len(dirs), axis=0), np.tile(dirs, (n, 1)))
+        labels = np.full(len(face), -1, np.int64)
+        hit = face >= 0
+        labels[hit] = self.vertex_labels[self.faces[face[hit], np.argmax(bary[hit], axis=1)]]
+        labels = labels.reshape(n, len(dirs))
+        share = np.stack([(labels == cid).mean(axis=1) for cid in self.calyx_ids], axis=1)
+        best = np.argmax(share, axis=1)
+        ok = share[np.arange(n), best] > min_share
+        out[ok] = np.asarray(self.calyx_ids, np.int32)[best[ok]]
+        return out
 
     def _grid_rays(self, camera: Camera, grid_step_px: int, mask: np.ndarray):
         """Cached (uv (k, 2), rays_cam (k, 3), min_cos) of a camera, grid and mask."""
@@ -559,7 +607,10 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
     is_calyx = np.zeros(int(max(index.vertex_labels.max(), index.calyx_ids.max(initial=0))) + 1,
                         bool)
     is_calyx[index.calyx_ids] = True
-    n_outside = int((~index.inside(camera_center(R, t))).sum()) if n else 0
+    centres = camera_center(R, t) if n else np.zeros((0, 3))
+    n_outside = int((~index.inside(centres)).sum()) if n else 0
+    enclosing = index.enclosing_calyx(centres, int(conf["surround_rays"]),
+                                      float(conf["min_surround_share"]))
     if n_outside:
         logger.warning("%d of %d localized poses have their camera centre outside the CT lumen "
                        "(localization should have rejected them)", n_outside, n)
@@ -571,17 +622,22 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
         lab = index.vertex_labels[seen]
         keep = is_calyx[lab]
         seen, lab = seen[keep], lab[keep]
+        parts: dict[int, np.ndarray] = {}
         if len(seen):
             order = np.argsort(lab, kind="stable")           # seen is ascending: stays so
             seen, lab = seen[order], lab[order]
             ids, starts = np.unique(lab, return_index=True)
-            for cid, part in zip(ids, np.split(seen, starts[1:])):
-                cols["frame"].append(int(frame[i]))
-                cols["t_s"].append(float(t_s[i]))
-                cols["calyx_id"].append(int(cid))
-                cols["n_seen"].append(len(part))
-                cols["vertices"].append(part.astype(np.int32))
-                cols["interpolated"].append(bool(interp[i]))
+            parts = {int(cid): part for cid, part in zip(ids, np.split(seen, starts[1:]))}
+        if enclosing[i] >= 0 and int(enclosing[i]) not in parts:
+            parts[int(enclosing[i])] = np.zeros(0, np.int64)
+        for cid in sorted(parts):
+            cols["frame"].append(int(frame[i]))
+            cols["t_s"].append(float(t_s[i]))
+            cols["calyx_id"].append(cid)
+            cols["n_seen"].append(len(parts[cid]))
+            cols["vertices"].append(parts[cid].astype(np.int32))
+            cols["interpolated"].append(bool(interp[i]))
+            cols["camera_inside"].append(cid == int(enclosing[i]))
         if (i + 1) % step == 0 or i + 1 == n:
             logger.info("visibility: %d/%d localized frames (%.0f %%)", i + 1, n,
                         100.0 * (i + 1) / n)
@@ -594,7 +650,8 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
                  np.zeros(0, np.int32), pa.int32()))
     arrays = [pa.array(cols["frame"], pa.int64()), pa.array(cols["t_s"], pa.float64()),
               pa.array(cols["calyx_id"], pa.int32()), pa.array(cols["n_seen"], pa.int32()),
-              vert_arr, pa.array(cols["interpolated"], pa.bool_())]
+              vert_arr, pa.array(cols["interpolated"], pa.bool_()),
+              pa.array(cols["camera_inside"], pa.bool_())]
     schema = VISIBILITY_SCHEMA.with_metadata({k: json.dumps(v) for k, v in meta.items()})
     return pa.Table.from_arrays(arrays, schema=schema)
 
@@ -686,13 +743,16 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--grid-step-px", type=int, default=DEFAULT_CONF["grid_step_px"])
     p.add_argument("--max-view-depth-mm", type=float, default=DEFAULT_CONF["max_view_depth_mm"])
     p.add_argument("--mark", choices=["triangle", "nearest"], default=DEFAULT_CONF["mark"])
+    p.add_argument("--surround-rays", type=int, default=DEFAULT_CONF["surround_rays"])
+    p.add_argument("--min-surround-share", type=float, default=DEFAULT_CONF["min_surround_share"])
     return p
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``calyxcheck visibility`` from parsed :func:`add_arguments` arguments."""
     conf = {"grid_step_px": args.grid_step_px, "max_view_depth_mm": args.max_view_depth_mm,
-            "mark": args.mark}
+            "mark": args.mark, "surround_rays": args.surround_rays,
+            "min_surround_share": args.min_surround_share}
     d = Path(args.mesh_dir)
     table = main(args.poses, d / "ct_mesh.ply", d / "vertex_labels.parquet",
                  d / "calyces.parquet", args.intrinsics, args.mask, args.out, conf)

@@ -17,10 +17,17 @@ For one query video and every calyx of the phantom (``calyces.parquet``):
     entered, so ``min_view_share`` is 0.1 by default.
 ``n_frames_in_view``
     The number of frames counted in ``dwell_s``.
+``inside_s``
+    Time the scope tip was *inside* the calyx: the localized frames whose camera centre the
+    visibility stage found enclosed by the calyx's wall (``camera_inside``), one frame
+    interval each, as for ``dwell_s``.
 ``visited``
-    ``score > vs_thd``, and in ``mode="dwell"`` (default) also ``dwell_s >= min_dwell_s``. The
-    paper's rule (``mode="paper"``) is the score alone; its main failure was a brief glance
-    into a calyx counted as a visit, which the dwell time is there to catch.
+    ``score > vs_thd``, and in ``mode="inside"`` (default) also ``inside_s >= min_inside_s``;
+    in ``mode="dwell"`` also ``dwell_s >= min_dwell_s`` instead. The paper's rule
+    (``mode="paper"``) is the score alone; its main failure was a brief glance into a calyx
+    counted as a visit. Time *in view* does not separate the two on every cohort (demo seed 3:
+    glances in view up to 3.7 s, visits as little as 1.8 s); time *inside* does, since a glance
+    never enters.
 
 With ``use_interpolated=False`` the frames whose pose the localization interpolated (rather
 than estimated) are left out of all of the above.
@@ -28,7 +35,8 @@ than estimated) are left out of all of the above.
 Output ``visitation/{video}.parquet`` (:data:`VISITATION_SCHEMA`): one row per calyx, in the
 order of ``calyces.parquet``: ``video_id`` (string), ``calyx_id`` (int32), ``calyx_name``
 (string), ``n_vertices`` (int64), ``score`` (float64), ``dwell_s`` (float64), ``first_seen_s``
-(float64, null when never in view), ``n_frames_in_view`` (int32), ``visited`` (bool). Schema
+(float64, null when never in view), ``n_frames_in_view`` (int32), ``visited`` (bool),
+``inside_s`` (float64). Schema
 metadata (JSON values): ``conf``, ``frame_interval_s``, ``n_frames``, ``n_frames_used``,
 ``visibility``, ``poses``, ``calyces``.
 """
@@ -71,35 +79,44 @@ DEFAULT_CONF = {
     # >= 3.07 s at share 0.1; 2.5 s is the middle of that gap. Threshold calibration should
     # learn it from a lab's own annotations.
     "min_dwell_s": 2.5,
-    "mode": "dwell",           # "paper": score only; "dwell": score and dwell time
+    # mode "inside": also inside the calyx at least this long, s. On demo seeds 1 and 3 (88
+    # annotated calyces, localized poses) glances had <= 0.33 s inside, visits >= 1.0 s.
+    "min_inside_s": 0.7,
+    # "paper": score only; "dwell": score and time in view; "inside": score and time inside
+    "mode": "inside",
     "use_interpolated": True,  # count frames whose pose was interpolated by the localization
 }
-_MODES = ("paper", "dwell")
+_MODES = ("paper", "dwell", "inside")
 
 VISITATION_SCHEMA = pa.schema([
     ("video_id", pa.string()), ("calyx_id", pa.int32()), ("calyx_name", pa.string()),
     ("n_vertices", pa.int64()), ("score", pa.float64()), ("dwell_s", pa.float64()),
     ("first_seen_s", pa.float64()), ("n_frames_in_view", pa.int32()), ("visited", pa.bool_()),
+    ("inside_s", pa.float64()),
 ])
 
 
-def classify(scores, dwell, conf: dict | None = None) -> np.ndarray:
-    """Visited or missed, from visitation scores and dwell times.
+def classify(scores, dwell, conf: dict | None = None, inside=None) -> np.ndarray:
+    """Visited or missed, from visitation scores, dwell times and times inside.
 
     Parameters
     ----------
     scores : (n,) float
         Visitation scores, 0..1.
     dwell : (n,) float
-        Dwell times, s (ignored in mode "paper").
+        Dwell times (in view), s; used in mode "dwell".
     conf : dict, optional
-        Overrides of :data:`DEFAULT_CONF` (``vs_thd``, ``min_dwell_s``, ``mode`` are used), so
-        that threshold calibration can call it with candidate thresholds.
+        Overrides of :data:`DEFAULT_CONF` (``vs_thd``, ``min_dwell_s``, ``min_inside_s``,
+        ``mode`` are used), so that threshold calibration can call it with candidate
+        thresholds.
+    inside : (n,) float, optional
+        Times inside the calyx, s; needed in mode "inside".
 
     Returns
     -------
     (n,) bool
-        ``scores > vs_thd``, and ``dwell >= min_dwell_s`` too in mode "dwell".
+        ``scores > vs_thd``, and ``dwell >= min_dwell_s`` too in mode "dwell",
+        ``inside >= min_inside_s`` in mode "inside".
     """
     conf = merge_conf(DEFAULT_CONF, conf, "visitation")
     if conf["mode"] not in _MODES:
@@ -110,6 +127,11 @@ def classify(scores, dwell, conf: dict | None = None) -> np.ndarray:
     if conf["mode"] == "dwell":
         dwell = np.broadcast_to(np.asarray(dwell, np.float64), scores.shape)
         visited &= dwell >= float(conf["min_dwell_s"])
+    elif conf["mode"] == "inside":
+        if inside is None:
+            raise ValueError("visitation mode 'inside' needs the times inside each calyx")
+        inside = np.broadcast_to(np.asarray(inside, np.float64), scores.shape)
+        visited &= inside >= float(conf["min_inside_s"])
     return visited
 
 
@@ -122,6 +144,11 @@ def frame_interval_s(poses: pa.Table) -> float:
 
 
 def _check_visibility(vis: pa.Table, name) -> pa.Table:
+    if "camera_inside" not in vis.column_names and set(VISIBILITY_SCHEMA.names) - {
+            "camera_inside"} <= set(vis.column_names):
+        raise ValueError(f"{name}: no column 'camera_inside': it was written by an older "
+                         "version of the visibility stage; run that stage again (remove the "
+                         "file, or snakemake --forcerun visibility)")
     _require_columns(vis, VISIBILITY_SCHEMA.names, name)
     try:
         return pa.table({f.name: vis[f.name].cast(f.type) for f in VISIBILITY_SCHEMA})
@@ -190,10 +217,12 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
     frames_used = len(np.unique(visibility["frame"].to_numpy(zero_copy_only=False)))
     t_s = visibility["t_s"].to_numpy(zero_copy_only=False)
     n_seen = visibility["n_seen"].to_numpy(zero_copy_only=False)
+    cam_inside = visibility["camera_inside"].fill_null(False).to_numpy(zero_copy_only=False)
     vertices = visibility["vertices"]
 
     score = np.zeros(len(ids))
     dwell = np.zeros(len(ids))
+    inside = np.zeros(len(ids))
     n_in_view = np.zeros(len(ids), np.int32)
     first: list[float | None] = [None] * len(ids)
     for k, (cid, nv) in enumerate(zip(ids, n_vert)):
@@ -202,6 +231,7 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
             continue
         seen = pc.list_flatten(vertices.take(pa.array(rows))).to_numpy()
         score[k] = len(np.unique(seen)) / nv
+        inside[k] = int(cam_inside[rows].sum()) * dt
         in_view = rows[n_seen[rows] / nv >= float(conf["min_view_share"])]
         n_in_view[k] = len(in_view)
         dwell[k] = len(in_view) * dt
@@ -212,14 +242,14 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
         raise ValueError(f"{names['visibility']}: calyx {int(ids[k])} has more distinct seen "
                          f"vertices than {names['calyces']} gives it ({n_vert[k]}): the files "
                          "come from different meshes")
-    visited = classify(score, dwell, conf)
+    visited = classify(score, dwell, conf, inside)
     meta = {"conf": conf, "frame_interval_s": dt, "n_frames": int(poses.num_rows),
             "n_frames_used": int(frames_used), **{k: str(v) for k, v in names.items()}}
     arrays = [pa.array([str(video_id)] * len(ids), pa.string()), pa.array(ids, pa.int32()),
               pa.array(cal_names, pa.string()), pa.array(n_vert, pa.int64()),
               pa.array(score, pa.float64()), pa.array(dwell, pa.float64()),
               pa.array(first, pa.float64()), pa.array(n_in_view, pa.int32()),
-              pa.array(visited, pa.bool_())]
+              pa.array(visited, pa.bool_()), pa.array(inside, pa.float64())]
     schema = VISITATION_SCHEMA.with_metadata({k: json.dumps(v) for k, v in meta.items()})
     return pa.Table.from_arrays(arrays, schema=schema)
 
@@ -285,6 +315,7 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--vs-thd", type=float, default=DEFAULT_CONF["vs_thd"])
     p.add_argument("--min-view-share", type=float, default=DEFAULT_CONF["min_view_share"])
     p.add_argument("--min-dwell-s", type=float, default=DEFAULT_CONF["min_dwell_s"])
+    p.add_argument("--min-inside-s", type=float, default=DEFAULT_CONF["min_inside_s"])
     p.add_argument("--mode", choices=list(_MODES), default=DEFAULT_CONF["mode"])
     p.add_argument("--no-interpolated", action="store_true",
                    help="leave out frames whose pose was interpolated")
@@ -294,7 +325,7 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Run ``calyxcheck visitation`` from parsed :func:`add_arguments` arguments."""
     conf = {"vs_thd": args.vs_thd, "min_view_share": args.min_view_share,
-            "min_dwell_s": args.min_dwell_s, "mode": args.mode,
+            "min_dwell_s": args.min_dwell_s, "min_inside_s": args.min_inside_s, "mode": args.mode,
             "use_interpolated": not args.no_interpolated}
     table = main(args.visibility, args.poses, args.calyces, args.video_id, args.out, conf)
     for row in table.to_pylist():

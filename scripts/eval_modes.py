@@ -1,8 +1,9 @@
 """Classification errors of each visitation mode on a finished run with annotations (not CI).
 
 For every query video with visibility and poses: the paper's rule (score > vs_thd), the
-dwell-aware rule (the configured defaults), and each with and without the gap-bridged
-(interpolated) frames, all against the expert annotations. Prints one line per mode with the
+dwell-aware rule (time in view), the inside rule (time with the scope inside the calyx; the
+default), and each with and without the gap-bridged (interpolated) frames, all against the
+expert annotations. Prints one line per mode with the
 errors split into missed visits and glances or skips counted as visits.
 
     .venv/bin/python scripts/eval_modes.py results/demo data/demo/annotations.tsv
@@ -23,6 +24,8 @@ MODES = {
     "paper, no gap bridging": {"mode": "paper", "use_interpolated": False},
     "dwell-aware": {"mode": "dwell"},
     "dwell-aware, no gap bridging": {"mode": "dwell", "use_interpolated": False},
+    "inside": {"mode": "inside"},
+    "inside, no gap bridging": {"mode": "inside", "use_interpolated": False},
 }
 
 
@@ -54,7 +57,7 @@ def main(results: Path, annotations: Path) -> int:
                     wrong_missed += visited
                     wrong_visited += not visited
                     detail.append(f"{v}:{row['calyx_id']}({intent}, score {row['score']:.2f}, "
-                                  f"dwell {row['dwell_s']:.1f} s)")
+                                  f"dwell {row['dwell_s']:.1f} s, inside {row['inside_s']:.1f} s)")
         err = wrong_missed + wrong_visited
         print(f"{name:<30} {n - err}/{n} correct ({100 * (n - err) / max(n, 1):.1f} %): "
               f"{wrong_missed} visits missed, {wrong_visited} non-visits counted"

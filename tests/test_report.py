@@ -92,6 +92,7 @@ def _visibility(index: MeshIndex) -> pa.Table:
             cols["n_seen"].append(len(seen))
             cols["vertices"].append(seen.tolist())
             cols["interpolated"].append(f in INTERPOLATED)
+            cols["camera_inside"].append(False)
     meta = {"conf": json.dumps({"grid_step_px": 4, "max_view_depth_mm": 30.0,
                                 "mark": "triangle"})}
     return pa.table({f.name: pa.array(cols[f.name], f.type) for f in VISIBILITY_SCHEMA},
@@ -151,7 +152,8 @@ def test_calyx_states_of_planted_rows():
                       "score": list(cols["score"]), "dwell_s": [0.0] * len(rows),
                       "first_seen_s": [None] * len(rows),
                       "n_frames_in_view": pa.array(cols["n_frames_in_view"], pa.int32()),
-                      "visited": list(cols["visited"])}, schema=VISITATION_SCHEMA)
+                      "visited": list(cols["visited"]),
+                      "inside_s": [0.0] * len(rows)}, schema=VISITATION_SCHEMA)
     assert calyx_states(table) == {1: "visited", 2: "glanced", 3: "glanced", 4: "glanced",
                                    5: "missed", 6: "missed"}
     # a stricter score threshold in the table's own conf turns the score-only glance missed

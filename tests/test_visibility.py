@@ -264,12 +264,19 @@ def test_visibility_table_follows_the_contract(world, index, run_main):
     keys = [(r["frame"], r["calyx_id"]) for r in rows]
     assert keys == sorted(set(keys))                              # one row per (frame, calyx)
     calyx_ids = set(index.calyx_ids.tolist())
+    centre = dict(zip(frames.tolist(), world["traj"].position_mm[frames]))
+    enclosing = dict(zip(frames.tolist(), index.enclosing_calyx(np.stack(list(centre.values())))))
     for r in rows:
-        assert r["calyx_id"] in calyx_ids and r["n_seen"] == len(r["vertices"]) > 0
+        # a row per calyx seen, plus the one the camera is in even if it saw nothing of it
+        assert r["calyx_id"] in calyx_ids and r["n_seen"] == len(r["vertices"])
+        assert r["n_seen"] > 0 or r["camera_inside"]
+        assert r["camera_inside"] == (r["calyx_id"] == enclosing[r["frame"]])
         assert r["vertices"] == sorted(set(r["vertices"]))
         assert (index.vertex_labels[r["vertices"]] == r["calyx_id"]).all()
         assert r["t_s"] == t_of[r["frame"]] and r["interpolated"] == interp_of[r["frame"]]
     assert any(r["interpolated"] for r in rows)
+    inside_frames = {r["frame"] for r in rows if r["camera_inside"]}
+    assert inside_frames == {f for f in frames[loc].tolist() if enclosing[f] >= 0} != set()
     # the same as the per-frame function for one frame
     f = rows[len(rows) // 2]["frame"]
     i = int(np.nonzero(frames == f)[0][0])
@@ -278,6 +285,25 @@ def test_visibility_table_follows_the_contract(world, index, run_main):
     got = sorted(v for r in rows if r["frame"] == f for v in r["vertices"])
     assert got == sorted(v for v in seen.tolist() if index.vertex_labels[v] in calyx_ids)
     assert poses["localized"][i].as_py()
+
+
+def test_the_calyx_the_camera_is_inside(world, index):
+    """enclosing_calyx against the generator's anatomy (``in_calyx``: which calyx the camera
+    centre is in). Measured: 78 of the visit's 89 frames found inside it (the rest at its
+    mouth), no frame given a calyx the camera is not in, and none of the glance's 10 frames,
+    which the anatomy counts as just inside the mouth."""
+    traj = world["traj"]
+    gt = traj.in_calyx
+    enc = index.enclosing_calyx(traj.position_mm)
+    assert enc.shape == gt.shape and enc.dtype == np.int32
+    assert (enc[enc >= 0] == gt[enc >= 0]).all()
+    visit, glance = world["visit"], world["glance"]
+    assert (enc == visit).sum() >= 0.8 * (gt == visit).sum()
+    assert (enc == glance).sum() <= 3 and not np.isin(enc, world["skips"]).any()
+    assert ((gt == 0) <= (enc == -1)).all()           # in the pelvis or a major calyx: none
+    far = traj.position_mm[::20] + np.array([300.0, 0.0, 0.0])
+    assert (index.enclosing_calyx(far) == -1).all()   # outside, most rays miss the mesh
+    assert index.enclosing_calyx(np.zeros((0, 3))).shape == (0,)
 
 
 def test_no_localized_frame_gives_an_empty_table(world, index):

@@ -71,6 +71,11 @@ def test_visited_calyx_scores_high_skipped_ones_zero_and_a_glance_is_brief(world
     # the visit's view time is at least the time the camera spends inside it
     inside_s = (traj.in_calyx == world["visit"]).sum() / traj.fps
     assert visit["dwell_s"] > 0.5 * inside_s
+    # time inside (default mode): measured visit 2.2 s of the anatomy's 2.97 s (its mouth and
+    # the unlocalized frames are not counted), glance 0: the default rule calls it missed
+    assert 0.6 * inside_s <= visit["inside_s"] <= inside_s + DT
+    assert glance["inside_s"] < DEFAULT_CONF["min_inside_s"] <= visit["inside_s"]
+    assert not glance["visited"] and all(rows[s]["inside_s"] == 0.0 for s in skips)
 
 
 def test_visitation_table_follows_the_contract(world, tmp_path):
@@ -79,7 +84,8 @@ def test_visitation_table_follows_the_contract(world, tmp_path):
     read = pq.read_table(out)
     assert read.schema.remove_metadata() == VISITATION_SCHEMA
     assert read.column_names == ["video_id", "calyx_id", "calyx_name", "n_vertices", "score",
-                                 "dwell_s", "first_seen_s", "n_frames_in_view", "visited"]
+                                 "dwell_s", "first_seen_s", "n_frames_in_view", "visited",
+                                 "inside_s"]
     calyces = pq.read_table(world["mesh"]["calyces"])
     assert read["calyx_id"].to_pylist() == calyces["calyx_id"].to_pylist()   # every calyx
     assert read["calyx_name"].to_pylist() == calyces["name"].to_pylist()
@@ -117,18 +123,22 @@ def test_interpolated_frames_are_left_out_on_request(world, tmp_path):
 
 # ----------------------------------------------------------------------------- constructed
 def constructed(seen: dict[int, list[tuple[int, list[int]]]], n_frames: int = 40,
-                dt: float = 0.1, interpolated: set[int] = frozenset()):
+                dt: float = 0.1, interpolated: set[int] = frozenset(),
+                inside: dict[int, set[int]] | None = None):
     """Visibility, poses and calyx tables of a made-up video.
 
     ``seen``: calyx id -> [(frame, vertex ids)]; calyx ids 10 and 20 have 100 vertices each,
-    30 has 50. Frames are ``0 .. n_frames - 1`` at ``dt`` seconds; the odd ones from 30 on are
-    not localized (they leave the median frame interval at ``dt``).
+    30 has 50. ``inside``: calyx id -> the frames whose camera is inside it (they must be among
+    its ``seen`` frames). Frames are ``0 .. n_frames - 1`` at ``dt`` seconds; the odd ones from
+    30 on are not localized (they leave the median frame interval at ``dt``).
     """
+    inside = inside or {}
     rows = []
     for cid, frames in seen.items():
         for f, verts in frames:
             rows.append({"frame": f, "t_s": f * dt, "calyx_id": cid, "n_seen": len(verts),
-                         "vertices": sorted(verts), "interpolated": f in interpolated})
+                         "vertices": sorted(verts), "interpolated": f in interpolated,
+                         "camera_inside": f in inside.get(cid, set())})
     rows.sort(key=lambda r: (r["frame"], r["calyx_id"]))
     vis = pa.Table.from_pylist(rows, schema=VISIBILITY_SCHEMA)
     frame = np.arange(n_frames)
@@ -173,12 +183,35 @@ def test_dwell_mode_rejects_a_high_scoring_glance_that_paper_mode_accepts():
     assert high[10]["n_frames_in_view"] == 3
 
 
+def test_inside_mode_rejects_a_long_look_from_the_mouth_and_keeps_a_short_visit():
+    # calyx 10: looked at for 2 s (20 frames, 70 % of it) without entering -- what dwell mode
+    # takes for a visit; calyx 20: in view 0.8 s, the scope inside it for 0.8 s
+    seen = {10: [(f, list(range(70))) for f in range(0, 20)],
+            20: [(f, list(range(60))) for f in range(20, 28)]}
+    vis, poses, calyces = constructed(seen, inside={20: set(range(20, 28))})
+    base = {"min_view_share": 0.1, "min_dwell_s": 1.5, "min_inside_s": 0.5}
+    dwell = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "mode": "dwell"}))
+    inside = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "mode": "inside"}))
+    assert dwell[10]["visited"] and not dwell[20]["visited"]
+    assert not inside[10]["visited"] and inside[20]["visited"]
+    assert inside[10]["inside_s"] == 0.0 and inside[20]["inside_s"] == pytest.approx(0.8)
+    assert inside[20]["dwell_s"] == pytest.approx(0.8) and inside[30]["inside_s"] == 0.0
+    # a visitation table written before the column existed is refused with the remedy
+    with pytest.raises(ValueError, match="camera_inside.*older version.*visibility"):
+        visitation_table(vis.drop_columns(["camera_inside"]), poses, calyces, "v", base)
+
+
 def test_classify_thresholds():
     scores = np.array([0.45, 0.46, 0.9, 0.9, 0.1])
     dwell = np.array([5.0, 5.0, 0.5, 0.49, 9.0])
-    assert classify(scores, dwell, {"min_dwell_s": 0.5}).tolist() == [False, True, True, False, False]
+    inside = np.array([1.0, 0.7, 0.69, 2.0, 3.0])
+    assert classify(scores, dwell, {"mode": "dwell", "min_dwell_s": 0.5}).tolist() == \
+        [False, True, True, False, False]
     assert classify(scores, dwell, {"mode": "paper"}).tolist() == [False, True, True, True, False]
-    assert classify(scores, dwell, {"vs_thd": 0.05, "min_dwell_s": 0.0}).all()
+    assert classify(scores, dwell, {"mode": "dwell", "vs_thd": 0.05, "min_dwell_s": 0.0}).all()
+    assert classify(scores, dwell, {}, inside).tolist() == [False, True, False, True, False]
+    with pytest.raises(ValueError, match="needs the times inside"):
+        classify(scores, dwell, {"mode": "inside"})
     with pytest.raises(ValueError, match="mode"):
         classify(scores, dwell, {"mode": "both"})
     with pytest.raises(ValueError, match="unknown visitation settings: vs_thr"):
@@ -189,7 +222,7 @@ def test_a_calyx_seen_only_in_interpolated_frames():
     vis, poses, calyces = constructed({20: [(f, list(range(10 * f, 10 * f + 10)))
                                             for f in range(8)]},
                                       interpolated=set(range(8)))
-    base = {"min_dwell_s": 0.5}  # 8 frames at 10 fps
+    base = {"mode": "dwell", "min_dwell_s": 0.5}  # 8 frames at 10 fps
     on = rows_by_calyx(visitation_table(vis, poses, calyces, "v", base))
     off = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "use_interpolated": False}))
     assert on[20]["score"] == pytest.approx(0.8) and on[20]["visited"]

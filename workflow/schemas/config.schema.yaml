@@ -677,6 +677,23 @@ properties:
         type: string
         enum: [triangle, nearest]
         default: triangle
+      surround_rays:
+        description: >-
+          Rays cast in all directions from each camera centre to decide which calyx the scope
+          tip is inside (column camera_inside; visitation mode `inside`).
+        type: integer
+        minimum: 8
+        default: 64
+      min_surround_share:
+        description: >-
+          The tip is inside the calyx whose wall most of those rays hit first, when that is more
+          than this share of them (at a calyx's mouth it is not). 0.4 rather than a majority:
+          from inside a shallow cup many rays leave through its mouth (demo seed 1 phantom A
+          calyx 5: visits had 0.1 s inside at 0.5).
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        default: 0.4
 
   visitation:
     description: Stage 'visitation' -- per video and calyx, score, dwell time and visited.
@@ -714,11 +731,23 @@ properties:
         type: number
         minimum: 0
         default: 2.5
+      min_inside_s:
+        description: >-
+          Mode `inside` also needs the scope tip inside the calyx this long (s; the visibility
+          stage's camera_inside). A glance looks in from the calyx's mouth and does not enter:
+          on demo seeds 1 and 3 (88 annotated calyces) glances had at most 0.33 s inside and
+          visits at least 1.0 s; 0.7 s is about the middle.
+        type: number
+        minimum: 0
+        default: 0.7
       mode:
-        description: "`paper`: score only; `dwell`: score and dwell time."
+        description: >-
+          `paper`: score only; `dwell`: score and time in view; `inside`: score and time with
+          the scope inside the calyx. Time in view did not separate glances from visits on demo
+          seed 3 (glances in view up to 3.7 s, visits from 1.8 s); time inside did.
         type: string
-        enum: [paper, dwell]
-        default: dwell
+        enum: [paper, dwell, inside]
+        default: inside
       use_interpolated:
         description: Count frames whose pose was interpolated by gap bridging.
         type: boolean
