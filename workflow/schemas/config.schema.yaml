@@ -736,7 +736,8 @@ properties:
           Mode `inside` also needs the scope tip inside the calyx this long (s; the visibility
           stage's camera_inside). A glance looks in from the calyx's mouth and does not enter:
           on demo seeds 1 and 3 (88 annotated calyces) glances had at most 0.33 s inside and
-          visits at least 1.0 s; 0.7 s is about the middle.
+          visits at least 1.0 s; 0.7 s is about the middle. Held out, seed 2 and seed 4's
+          phantom A each had one glance 0.9 s inside (64 calyces, 62 right).
         type: number
         minimum: 0
         default: 0.7
