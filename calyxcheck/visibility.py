@@ -32,11 +32,11 @@ One row per localized frame and calyx with at least one seen vertex (see
 ``n_seen`` (int32), ``vertices`` (list<int32>, the calyx's seen vertex ids, ascending),
 ``interpolated`` (bool), ``camera_inside`` (bool): the scope tip is *inside* this calyx, i.e.
 of ``surround_rays`` rays cast from the camera centre in all directions, more first hit this
-calyx's wall than any other calyx's, and more than ``min_surround_share`` of them (:meth:`MeshIndex.enclosing_calyx`). A frame whose camera
-is inside a calyx it saw nothing of still gets that calyx's row (``n_seen`` 0). A localized
-frame that saw no calyx and is in none has no row; the poses table says which frames were
-localized. Schema metadata (JSON values): ``conf``, ``camera``,
-``n_frames``, ``n_localized``, ``n_outside`` (localized poses whose camera centre is outside the
+calyx's wall than any other calyx's, and more than ``min_surround_share`` of them
+(:meth:`MeshIndex.enclosing_calyx`). A frame whose camera is inside a calyx it saw nothing of
+still gets that calyx's row (``n_seen`` 0). A localized frame that saw no calyx and is in none
+has no row; the poses table says which frames were localized. Schema metadata (JSON values):
+``conf``, ``camera``, ``n_frames``, ``n_localized``, ``n_outside`` (localized poses whose camera centre is outside the
 lumen), ``poses`` (file name), ``mesh`` (file name), ``n_mesh_vertices``.
 
 Scores computed from this table depend somewhat on the ray density: on the synthetic phantom a
