@@ -96,7 +96,7 @@ def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, se
     """
     scores = np.asarray(scores, float)
     dwell = np.asarray(dwell, float)
-    inside = np.zeros(len(scores)) if inside is None else np.asarray(inside, float)
+    inside = None if inside is None else np.asarray(inside, float)
     truth = np.asarray(truth, bool)
     n_pos, n_neg = int(truth.sum()), int((~truth).sum())
     if folds < 2 or repeats < 1:
@@ -121,7 +121,7 @@ def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, se
             thd = 0.5 * (tr_pos.mean() + tr_neg.mean())
             thresholds.append(thd)
             pred[test] = classify(scores[test], dwell[test], {**conf, "vs_thd": thd},
-                                  inside[test])
+                                  None if inside is None else inside[test])
             pred_paper[test] = classify(scores[test], dwell[test],
                                         {**conf, "vs_thd": thd, "mode": "paper"})
         acc.append(float((pred == truth).mean()))

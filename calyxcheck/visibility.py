@@ -607,8 +607,8 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
     is_calyx = np.zeros(int(max(index.vertex_labels.max(), index.calyx_ids.max(initial=0))) + 1,
                         bool)
     is_calyx[index.calyx_ids] = True
-    centres = camera_center(R, t) if n else np.zeros((0, 3))
-    n_outside = int((~index.inside(centres)).sum()) if n else 0
+    centres = camera_center(R, t)                      # (n, 3); (0, 3) when none localized
+    n_outside = int((~index.inside(centres)).sum())
     enclosing = index.enclosing_calyx(centres, int(conf["surround_rays"]),
                                       float(conf["min_surround_share"]))
     if n_outside:

@@ -346,16 +346,11 @@ def test_outside_mesh_filter(world, query_run):
     table, _ = query_run
     ok = table["localized"].to_numpy()
     k = int(np.nonzero(ok)[0][3])
-    qt = np.stack([table[c].to_numpy() for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")], axis=1)
-    R, t = qt_to_pose(qt[k])
-    c = camera_center(R[0], t[0]) + np.array([0.0, 0.0, 60.0])
-    assert not ph.inside(c[None])[0]
-    moved = pose_to_qt(R, (-R[0] @ c)[None])[0]
-    cols = {name: table[name].to_pylist() for name in table.column_names}
-    for name, v in zip(("qw", "qx", "qy", "qz", "tx", "ty", "tz"), moved):
-        cols[name][k] = float(v)
+    moved = _moved(table, {k: [0.0, 0.0, 60.0]})
+    R, t = qt_to_pose(np.array([moved[c][k].as_py() for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]))
+    assert not ph.inside(camera_center(R[0], t[0])[None])[0]
     # far from its neighbours too, so open the speed limit to test the mesh filter alone
-    out = filter_poses(pa.table(cols, schema=POSES_SCHEMA), inside=ph.inside, max_speed_mm_s=1e6)
+    out = filter_poses(moved, inside=ph.inside, max_speed_mm_s=1e6)
     reasons = out["reason"].to_pylist()
     assert reasons[k] == "outside_mesh" and not out["localized"].to_numpy()[k]
     assert out["localized"].to_numpy().sum() == ok.sum() - 1
