@@ -84,7 +84,9 @@ DEFAULT_CONF = {
     "outside_margin_mm": 1.5,       # a point this far outside the wall is clearly outside
     "outside_weight_mm": 10.0,      # score penalty per unit outside fraction (placement)
     "anchor_weight_mm": 0.2,        # score penalty per mm of mean break residual (placement)
-    "max_error_after_px": 8.0,      # points reprojecting worse after the correction are deleted
+    "max_error_after_px": 8.0,      # observations reprojecting worse after the correction: cut
+    "split_tracks": True,           # ... by re-placing the point (_split_track); False: delete it
+    "split_min_observations": 3,    # ... if it keeps at least this many observations
     # A bundle adjustment afterwards undoes part of the correction: a full one re-drifts (demo
     # phantom-A camera error 0.195 -> 0.586 mm); a points-only one (poses fixed) slides the
     # poorly conditioned points along their rays (phantom-B chamfer 0.24 -> 0.50 mm,
@@ -535,10 +537,32 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
         x = xyz[pid][None]
         rec.points3D[pid].xyz = sum(n * apply_similarity(T_seg[j], x)[0] for j, n in cnt.items()) / tot
     rec.update_point_3d_errors()
-    bad = [pid for pid in st["pids"] if not rec.points3D[pid].error <= conf["max_error_after_px"]]
-    for pid in bad:        # observations the correction cannot honour (across a break)
-        rec.delete_point3D(pid)
-    report["n_points_deleted"] = len(bad)
+    # points whose blend reprojects off some of their observations: seen across a break, or by
+    # segments whose corrections disagree there. Deleting them emptied whole stretches of
+    # demo seed 3 phantom B (2-17 of 160-420 points left in some keyframes), where query frames
+    # then found no match. Instead the point is put where one observing segment's correction
+    # maps it, the one that keeps most observations within the bound, and the others are cut
+    # from its track; a point no segment can place on two of its observations goes.
+    thr = float(conf["max_error_after_px"])
+    bad = [k for k, pid in enumerate(st["pids"]) if not rec.points3D[pid].error <= thr]
+    n_split = n_dropped = n_deleted = 0
+    for k in bad:
+        pid = st["pids"][k]
+        cut = (_split_track(rec, pid, [T_seg[j] for j in st["obs"][k]], xyz[pid], thr,
+                            int(conf["split_min_observations"]))
+               if conf["split_tracks"] else None)
+        if cut is not None:
+            n_split += 1
+            n_dropped += cut
+        else:
+            rec.delete_point3D(pid)
+            n_deleted += 1
+    rec.update_point_3d_errors()
+    report["n_points_checked"] = len(st["pids"])
+    report["n_points_inconsistent"] = len(bad)
+    report["n_points_split"] = n_split
+    report["n_observations_dropped"] = n_dropped
+    report["n_points_deleted"] = n_deleted
     report["reprojection_px_after_correction"] = float(rec.compute_mean_reprojection_error())
 
     if conf["bundle_adjust"]:
@@ -563,6 +587,46 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                 report["after"]["fitness"], before["outside_fraction"],
                 report["after"]["outside_fraction"], report["runtime_s"])
     return rec, report
+
+
+def _split_track(rec, pid: int, transforms: list[np.ndarray], x: np.ndarray,
+                 thr_px: float, min_kept: int = 3) -> int | None:
+    """Re-place one inconsistent 3D point by the correction of one of its observing segments.
+
+    Each similarity of ``transforms`` (the observing segments' ``S_j``, (4, 4)) maps the
+    point's uncorrected position ``x`` (3,); the one under which most observations reproject
+    within ``thr_px`` (ties: the smaller summed error) wins if it keeps at least ``min_kept``
+    (and 2). The point is moved there and its other observations are cut from the track.
+
+    Returns the number of observations cut (0 when one segment's correction alone fits them
+    all), or None with nothing changed when no transform keeps enough; the caller then
+    deletes the point.
+    """
+    track = [(el.image_id, el.point2D_idx) for el in rec.points3D[pid].track.elements]
+    xy = np.array([rec.images[i].points2D[j].xy for i, j in track])
+    best = None
+    for T in {id(T): T for T in transforms}.values():
+        y = apply_similarity(T, x[None])[0]
+        err = np.full(len(track), np.inf)
+        for k, (i, _) in enumerate(track):
+            img = rec.images[i]
+            xc = img.cam_from_world() * y
+            if xc[2] > 0:
+                proj = rec.cameras[img.camera_id].img_from_cam(xc)
+                if proj is not None:
+                    err[k] = float(np.linalg.norm(np.asarray(proj) - xy[k]))
+        ok = err <= thr_px
+        key = (int(ok.sum()), -float(err[ok].sum()))
+        if best is None or key > best[0]:
+            best = (key, y, ok)
+    if best is None or best[0][0] < max(2, min_kept):
+        return None
+    _, y, ok = best
+    rec.points3D[pid].xyz = y
+    for (i, j), keep in zip(track, ok):
+        if not keep:
+            rec.delete_observation(i, j)
+    return int((~ok).sum())
 
 
 def _run_index(st: dict, iid: int) -> int:
