@@ -21,7 +21,7 @@ import trimesh
 from .accuracy import em_pose_error, pose_error, reconstruction_accuracy
 from .camera import camera_center, qt_to_pose
 from .io import atomic_write_json
-from .registration import register_to_mesh, similarity_parts
+from .registration import RegistrationError, register_to_mesh, similarity_parts
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +44,14 @@ def camera_centres(rec) -> dict[str, np.ndarray]:
     return {img.name: np.asarray(img.projection_center()) for img in rec.images.values() if img.has_pose}
 
 
+class TrustError(RegistrationError):
+    """A registered model that its images or an EM track contradict, although it fits the CT
+    wall; another mapping of the same database may not have the fault."""
+
+
 def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, conf: dict,
-                  manual: dict | None = None, keyframes: str | None = None) -> dict:
+                  manual: dict | None = None, keyframes: str | None = None,
+                  em_tracks: dict[str, str] | None = None, remap: dict | None = None) -> dict:
     """Similarity ``ct_from_sfm`` of one phantom's model, and the model in CT millimetres.
 
     ``manual`` (from the config's ``register.manual.<phantom>``) holds either ``matrix`` (4×4)
@@ -57,17 +63,111 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     by piece against the CT wall (scale drift, breaks at ridge crossings), and the trust checks
     (``min_fitness``, ``max_outside_fraction``) apply to the corrected model. ``ct_from_sfm``
     stays the global similarity; ``sfm_ct/`` is the corrected model.
+
+    The CT wall alone cannot tell a misplaced piece of a model from a right one (a piece of a
+    tube fits the tube wherever it slides), so two more checks look at the corrected model
+    through other evidence (``registration.json`` "checks"):
+
+    - **images** (with the piecewise correction): the share of SfM points that reproject more
+      than ``piecewise_options.max_error_after_px`` from some of their observations once the
+      pieces are moved must stay <= ``max_inconsistent_fraction``;
+    - **EM** (``em_tracks``: video_id -> EM track of the phantom's EM-tracked reference
+      videos, with the keyframe table): the registered keyframes' camera centres against the
+      tracked positions, as :func:`calyxcheck.accuracy.em_pose_error` measures them (a rigid
+      fit on 10 % of the frames), mean <= ``max_em_error_mm``.
+
+    When one of those two fails and ``remap`` is given (``database``, ``image_root``,
+    ``summary``: the reconstruct rule's database, frames folder and reconstruction.json;
+    ``num_threads``), the database is mapped again with the next mapper seed, up to
+    ``conf['remap_attempts']`` times, and the first new model that passes is the one
+    registered (``registration.json`` "remap"; ``sfm/`` keeps the first mapping). A manual
+    transform refers to the first model's frame, so it is never remapped.
+
+    Anything that still fails is a :class:`~calyxcheck.registration.RegistrationError` that
+    names the model, the evidence and what to do; nothing is written.
     """
+    import pycolmap
+
+    conf = dict(conf)
+    attempts = int(conf.pop("remap_attempts", 1))
+    rec = pycolmap.Reconstruction(sfm_dir)
+    try:
+        rec, result = _register_model(rec, sfm_dir, mesh_ply, conf, manual, keyframes, em_tracks)
+    except TrustError as first:
+        if not remap or manual or attempts <= 0:
+            raise
+        rec, result = _remap_and_register(first, sfm_dir, mesh_ply, conf, keyframes, em_tracks,
+                                          remap, attempts)
+    out_model = Path(out_model)
+    shutil.rmtree(out_model, ignore_errors=True)
+    out_model.mkdir(parents=True)
+    rec.write(out_model)
+    atomic_write_json(out_json, result)
+    log.info("registered %d points: scale %.4f, fitness %.3f, RMSE %.3f mm (%s%s)",
+             result["n_points"], result["scale"], result["fitness"], result["inlier_rmse_mm"],
+             result["method"], ", piecewise" if "piecewise" in result else "")
+    return result
+
+
+def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: dict,
+                        keyframes: str | None, em_tracks: dict[str, str] | None, remap: dict,
+                        attempts: int):
+    """``attempts`` new mappings of the reference database (mapper seeds after the first
+    one's) until one registers and passes the checks -> (model in CT, result)."""
+    import tempfile
+
+    import pycolmap
+
+    from .reconstruction import _map, recover_collapse
+
+    rconf = json.loads(Path(remap["summary"]).read_text())["conf"]
+    errors = [str(first)]
+    for k in range(1, attempts + 1):
+        seed = int(rconf.get("seed", 0)) + k
+        log.warning("%s\n-> mapping the reference database again with mapper seed %d (attempt %d "
+                    "of %d, register.remap_attempts)", errors[-1], seed, k, attempts)
+        mconf = {**rconf, "seed": seed, "num_threads": int(remap.get("num_threads", 1))}
+        with tempfile.TemporaryDirectory(dir=Path(remap["database"]).parent) as tmp:
+            tmp = Path(tmp)
+            shutil.copy(remap["database"], tmp / "database.db")   # the mapper writes to it
+            (tmp / "models").mkdir()
+            models = _map(pycolmap, tmp / "database.db", Path(remap["image_root"]), tmp / "models", mconf)
+            if not models:
+                errors.append(f"mapping with seed {seed} gave no model")
+                continue
+            rec = max(models.values(), key=lambda r: r.num_reg_images())
+            rec, collapse = recover_collapse(rec, tmp / "database.db", Path(remap["image_root"]),
+                                             tmp / "models", mconf)
+            n_reg, reproj = rec.num_reg_images(), float(rec.compute_mean_reprojection_error())
+            try:
+                rec, result = _register_model(rec, f"{sfm_dir} (mapped again, seed {seed})", mesh_ply,
+                                              conf, None, keyframes, em_tracks)
+            except RegistrationError as e:
+                errors.append(str(e))
+                continue
+        result["remap"] = {"attempt": k, "seed": seed, "n_registered": int(n_reg),
+                           "reprojection_px": reproj, "collapse": collapse, "refused": errors}
+        log.warning("the model mapped again with seed %d passed the checks (%d keyframes)", seed, n_reg)
+        return rec, result
+    raise RegistrationError(" -- then, mapped again: ".join(errors)
+                            + f" ({attempts} new mapping(s) tried, register.remap_attempts)")
+
+
+def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict | None,
+                    keyframes: str | None, em_tracks: dict[str, str] | None):
+    """One model through the global similarity, the piecewise correction and the checks of
+    :func:`register_main` -> (the model, moved into CT mm; the registration.json dict).
+    ``sfm_dir`` only names the model in messages."""
     import pycolmap
 
     from .refine import refine_piecewise
     from .registration import DEFAULT_CONF as REG_DEFAULTS
-    from .registration import RegistrationError
 
     conf = dict(conf)
     piecewise = bool(conf.pop("piecewise", True)) and keyframes is not None
     piecewise_conf = conf.pop("piecewise_options", None) or {}
-    rec = pycolmap.Reconstruction(sfm_dir)
+    max_inconsistent = float(conf.pop("max_inconsistent_fraction", 0.3))
+    max_em_mm = float(conf.pop("max_em_error_mm", 3.0))
     pts = model_points(rec)
     verts, faces = load_mesh(mesh_ply)
     initial = landmarks = None
@@ -104,15 +204,76 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
                 f"outside the lumen (need <= {checks['max_outside_fraction']}); the reference "
                 f"videos may not cover the phantom, or need a manual initial transform "
                 f"(register.manual)")
-    out_model = Path(out_model)
-    shutil.rmtree(out_model, ignore_errors=True)
-    out_model.mkdir(parents=True)
-    rec.write(out_model)
-    atomic_write_json(out_json, result)
-    log.info("registered %d points: scale %.4f, fitness %.3f, RMSE %.3f mm (%s%s)", len(pts), scale,
-             result["fitness"], result["inlier_rmse_mm"], result["method"],
-             ", piecewise" if piecewise else "")
-    return result
+        result["checks"] = {"inconsistent_fraction": _check_images(report, max_inconsistent, sfm_dir, mesh_ply)}
+    if em_tracks and keyframes is not None:
+        errors = em_errors(rec, pq.read_table(keyframes).to_pylist(), em_tracks)
+        result.setdefault("checks", {})["em"] = errors
+        for video, e in errors.items():
+            if not e["mean_mm"] <= max_em_mm:
+                raise TrustError(
+                    f"{sfm_dir}: the registered model disagrees with the EM track "
+                    f"{em_tracks[video]}: its {video} cameras are {e['mean_mm']:.1f} mm (mean; "
+                    f"median {e['median_mm']:.1f}) from the tracked positions after a rigid fit "
+                    f"on {e['n_fiducials']} fiducial frames (need <= {max_em_mm:g} mm, "
+                    f"register.max_em_error_mm). A piece of the model is misplaced although it fits "
+                    f"the CT wall (fitness {result['fitness']:.3f}), or the track is not this "
+                    f"video's: allow more new mappings (register.remap_attempts), record the "
+                    f"reference again, or give register.manual landmarks")
+    return rec, result
+
+
+def _check_images(report: dict, bound: float, sfm_dir: str, mesh_ply: str) -> float:
+    """Share of the SfM points the piecewise correction left inconsistent with their images;
+    a RegistrationError above ``bound``."""
+    frac = report["n_points_inconsistent"] / max(report["n_points_checked"], 1)
+    if not frac <= bound:
+        scales = report.get("segment_scales") or [float("nan")]
+        raise TrustError(
+            f"{sfm_dir}: the piecewise correction to {mesh_ply} contradicts the images: "
+            f"{100 * frac:.0f} % of {report['n_points_checked']} SfM points no longer reproject "
+            f"onto their observations after it (need <= {100 * bound:g} %, "
+            f"register.max_inconsistent_fraction). The model drifts or breaks more than the CT "
+            f"wall can correct (segment scales {min(scales):.2f}-{max(scales):.2f}, "
+            f"{report.get('n_breaks', 0)} breaks): allow more new mappings "
+            f"(register.remap_attempts), or record the reference videos again, more slowly")
+    return frac
+
+
+def em_errors(rec, keyframes: list[dict], em_tracks: dict[str, str], seed: int = 0,
+              min_frames: int = 10) -> dict[str, dict]:
+    """EM pose error of a CT-registered model's keyframes, per EM-tracked reference video.
+
+    Parameters
+    ----------
+    rec : pycolmap.Reconstruction
+        The model in CT mm.
+    keyframes : list of dict
+        Rows of ``keyframes.parquet`` (``video_id``, ``frame``, ``name``).
+    em_tracks : dict
+        video_id -> EM track TSV (:func:`read_em_track`).
+    seed, min_frames
+        Seed of :func:`calyxcheck.accuracy.em_pose_error`; a video with fewer registered
+        keyframes that the track covers is skipped, with a warning.
+
+    Returns
+    -------
+    dict
+        video_id -> :func:`calyxcheck.accuracy.em_pose_error` (``mean_mm``, ``median_mm``, ...).
+    """
+    centres = camera_centres(rec)
+    out = {}
+    for video, em_path in sorted(em_tracks.items()):
+        em_frame, em_pos = read_em_track(em_path)
+        lookup = dict(zip(em_frame.tolist(), range(len(em_frame))))
+        rows = [r for r in keyframes if r["video_id"] == video and r["name"] in centres
+                and r["frame"] in lookup]
+        if len(rows) < min_frames:
+            log.warning("%s: only %d registered keyframes with EM positions; no EM pose error",
+                        video, len(rows))
+            continue
+        out[video] = em_pose_error(np.array([centres[r["name"]] for r in rows]),
+                                   em_pos[[lookup[r["frame"]] for r in rows]], seed=seed)
+    return out
 
 
 def read_pose_table(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -138,16 +299,22 @@ def read_em_track(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def accuracy_main(model_ct: str, mesh_ply: str, reconstruction_json: str, keyframes: str,
                   out_json: str, em_tracks: dict[str, str], gt_poses: dict[str, str],
-                  seed: int = 0) -> dict:
-    """``accuracy.json`` of one phantom's registered reference model (see DESIGN.md)."""
+                  seed: int = 0, registration_json: str | None = None) -> dict:
+    """``accuracy.json`` of one phantom's registered reference model (see DESIGN.md).
+
+    ``registration_json`` (optional): when ``register`` mapped the database again, the new
+    model's own reprojection error replaces reconstruct's, and ``remapped`` is set."""
     import pycolmap
 
     rec = pycolmap.Reconstruction(model_ct)
     verts, faces = load_mesh(mesh_ply)
     summary = json.loads(Path(reconstruction_json).read_text())
     acc = reconstruction_accuracy(model_points(rec, min_track=2, max_error_px=np.inf), verts, faces, seed=seed)
+    kf = pq.read_table(keyframes).to_pylist()
+    centres = camera_centres(rec)
     out = {
-        "registered_fraction": summary["registered_fraction"],
+        # of the registered model (a new mapping in register may differ from reconstruct's)
+        "registered_fraction": sum(r["name"] in centres for r in kf) / max(len(kf), 1),
         "n_keyframes": summary["n_keyframes"],
         **acc,
         # the SfM model's own mean reprojection error; the piecewise correction to CT trades
@@ -155,18 +322,11 @@ def accuracy_main(model_ct: str, mesh_ply: str, reconstruction_json: str, keyfra
         "reprojection_px": summary["reprojection_px"],
         "reprojection_px_ct": float(rec.compute_mean_reprojection_error()),
     }
-    kf = pq.read_table(keyframes).to_pylist()
-    centres = camera_centres(rec)
-    for video, em_path in sorted(em_tracks.items()):
-        rows = [r for r in kf if r["video_id"] == video and r["name"] in centres]
-        if len(rows) < 10:
-            log.warning("%s: only %d registered keyframes; no EM pose error", video, len(rows))
-            continue
-        em_frame, em_pos = read_em_track(em_path)
-        lookup = dict(zip(em_frame.tolist(), range(len(em_frame))))
-        rows = [r for r in rows if r["frame"] in lookup]
-        e = em_pose_error(np.array([centres[r["name"]] for r in rows]),
-                          em_pos[[lookup[r["frame"]] for r in rows]], seed=seed)
+    remap = json.loads(Path(registration_json).read_text()).get("remap") if registration_json else None
+    if remap:
+        out["reprojection_px"] = remap["reprojection_px"]
+        out["remapped"] = {"seed": remap["seed"], "attempt": remap["attempt"]}
+    for video, e in em_errors(rec, kf, em_tracks, seed=seed).items():
         out["em_pose_error_mean_mm"] = e["mean_mm"]
         out["em_pose_error_std_mm"] = e["std_mm"]
         out.setdefault("em_pose_error", {})[video] = e

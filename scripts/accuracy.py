@@ -14,4 +14,5 @@ run_logged(
     snakemake.output.accuracy,  # noqa: F821
     em_tracks=snakemake.params.em,  # noqa: F821
     gt_poses=snakemake.params.gt,  # noqa: F821
+    registration_json=snakemake.input.registration,  # noqa: F821
 )

@@ -4,7 +4,8 @@ For each seed, a synthetic cohort is generated and the workflow's stage 1 runs o
 (frames, calibration, mesh, reference SfM, automatic CT registration, accuracy:
 ``snakemake reference``). The registration counts as a success when the registered
 reference cameras are within ``--max-error-mm`` of their ground truth (mean, CT frame, no
-fitting). Prints one line per seed and the success count; with ``--json`` also writes them.
+fitting). Prints one line per seed and the counts (right; refused, which a lab sees; accepted
+although wrong, which it does not); with ``--json`` also writes them.
 
     .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo]
 
@@ -89,8 +90,10 @@ def main() -> int:
                   f"{r.get('gt_pose_error_mean_mm', float('nan')):>8.3f} {r['wall_s']:>7.0f}  "
                   f"{'ok' if ok else 'FAILED'}", flush=True)
     n_ok = sum(bool(r.get("success")) for r in rows)
+    n_failed = sum("error" in r for r in rows)
     print(f"automatic registration within {args.max_error_mm} mm: {n_ok} of {len(rows)} "
-          f"reference models")
+          f"reference models; {n_failed} refused (a job failed: the trust checks or an "
+          f"earlier step), {len(rows) - n_ok - n_failed} accepted although wrong (silent)")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0 if rows and n_ok == len(rows) else 1

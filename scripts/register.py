@@ -1,5 +1,5 @@
 """Snakemake script of rule ``register``: SfM model -> similarity to the CT mesh, piecewise
-correction, model in CT mm."""
+correction, trust checks (CT wall, images, EM track), model in CT mm."""
 
 from calyxcheck.io import run_logged
 from calyxcheck.reference import register_main
@@ -15,4 +15,8 @@ run_logged(
     conf=snakemake.params.conf,  # noqa: F821
     manual=snakemake.params.manual,  # noqa: F821
     keyframes=snakemake.input.keyframes,  # noqa: F821
+    em_tracks=snakemake.params.em,  # noqa: F821
+    remap={"database": snakemake.input.database, "summary": snakemake.input.summary,  # noqa: F821
+           "image_root": snakemake.params.frames_root,  # noqa: F821
+           "num_threads": snakemake.threads},  # noqa: F821
 )

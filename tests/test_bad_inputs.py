@@ -369,11 +369,12 @@ def stub_model(tmp_path, monkeypatch):
     mesh, _, _ = _sphere(tmp_path)
     sfm = tmp_path / "sfm"
     sfm.mkdir()
-    state = {"points": _shell_points(200, 10.0, 3), "after": None}
+    state = {"points": _shell_points(200, 10.0, 3), "after": None, "deleted": 0}
     monkeypatch.setattr(pycolmap, "Reconstruction", _FakeReconstruction)
     monkeypatch.setattr(ref, "model_points", lambda rec: state["points"])
-    monkeypatch.setattr(refine, "refine_piecewise",
-                        lambda rec, v, f, kf, conf: (rec, {"after": state["after"]}))
+    monkeypatch.setattr(refine, "refine_piecewise", lambda rec, v, f, kf, conf: (rec, {
+        "after": state["after"], "n_points_checked": 1000, "n_points_inconsistent": state["deleted"],
+        "segment_scales": [0.64, 1.97], "n_breaks": 10}))
     return sfm, mesh, state
 
 
@@ -395,6 +396,31 @@ def test_piecewise_registration_below_the_bounds_fails(tmp_path, stub_model, aft
     assert f"{sfm}: registration to {mesh} is not trustworthy" in text, text
     assert re.search(what, text), text
     assert not out_json.exists() and not out_model.exists()   # fail, not continue
+
+
+def test_a_correction_the_images_contradict_fails(tmp_path, stub_model):
+    """The wall fit is fine after the correction, but 68 % of the points (demo seed 4 phantom
+    B's share) no longer reproject onto their observations: the model is refused; at 10 %
+    (the most among the healthy demo models) it is written, with the share recorded."""
+    from calyxcheck.reference import register_main
+
+    sfm, mesh, state = stub_model
+    state["after"] = {"fitness": 0.94, "outside_fraction": 0.01}
+    state["deleted"] = 680
+    out_json, out_model = tmp_path / "registration.json", tmp_path / "sfm_ct"
+    args = (str(sfm), str(mesh), str(out_json), str(out_model), {**AS_GIVEN})
+    kwargs = {"manual": {"matrix": np.eye(4).tolist()}, "keyframes": "keyframes.parquet"}
+    with pytest.raises(RegistrationError) as info:
+        register_main(*args, **kwargs)
+    text = str(info.value)
+    assert f"{sfm}: the piecewise correction to {mesh} contradicts the images" in text, text
+    assert "68 % of 1000 SfM points" in text and "need <= 30 %" in text, text
+    assert "segment scales 0.64-1.97, 10 breaks" in text, text
+    assert not out_json.exists() and not out_model.exists()
+    state["deleted"] = 100
+    result = register_main(*args, **kwargs)
+    assert result["checks"]["inconsistent_fraction"] == pytest.approx(0.1)
+    assert json.loads(out_json.read_text())["checks"]["inconsistent_fraction"] == pytest.approx(0.1)
 
 
 def test_global_registration_failure_names_the_model(tmp_path, stub_model):

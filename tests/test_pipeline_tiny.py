@@ -57,6 +57,36 @@ def test_reference_model_is_accurate(run):
     assert acc["em_pose_error_mean_mm"] <= 1.5, acc
 
 
+def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
+    """The run's registration passed its image and EM checks with the numbers recorded. Then
+    the EM track of the reference video is planted with a misplaced piece (the positions of
+    its second half moved 12 mm, as a piece of a model slid along a calyx would be): the same
+    model is refused, with a message naming the track."""
+    from calyxcheck.reference import register_main
+    from calyxcheck.registration import RegistrationError
+
+    ref = run / "reference" / "phantom-A"
+    checks = _json(ref / "registration.json")["checks"]
+    assert checks["inconsistent_fraction"] <= 0.3, checks
+    assert checks["em"]["phantom-A_ref1"]["mean_mm"] <= 1.5, checks
+    em = run.parent / "data" / "em" / "phantom-A_ref1.tsv"
+    lines = em.read_text().splitlines()
+    head, rows = lines[0].split("\t"), [line.split("\t") for line in lines[1:]]
+    half, col = len(rows) // 2, head.index("tx")
+    for r in rows[half:]:
+        r[col] = f"{float(r[col]) + 12.0:.6f}"
+    bad = tmp_path / "phantom-A_ref1.tsv"
+    bad.write_text("\n".join("\t".join(r) for r in [head, *rows]) + "\n")
+    with pytest.raises(RegistrationError) as info:
+        register_main(str(ref / "sfm"), str(ref / "ct_mesh.ply"), str(tmp_path / "r.json"),
+                      str(tmp_path / "sfm_ct"), {}, keyframes=str(ref / "keyframes.parquet"),
+                      em_tracks={"phantom-A_ref1": str(bad)})
+    text = str(info.value)
+    assert f"disagrees with the EM track {bad}" in text, text
+    assert "need <= 3 mm" in text, text
+    assert not (tmp_path / "r.json").exists()
+
+
 def test_expert_query_is_localized_against_ground_truth(run):
     ev = _json(run / "evaluation" / "phantom-A_expert.json")
     gt = ev["ground_truth"]

@@ -41,6 +41,12 @@ rule register:
         model=f"{RESULTS}/reference/{{phantom}}/sfm",
         mesh=f"{RESULTS}/reference/{{phantom}}/ct_mesh.ply",
         keyframes=f"{RESULTS}/reference/{{phantom}}/keyframes.parquet",
+        # the EM-tracked reference videos' tracks: a check the CT wall cannot make
+        em=reference_em_tracks,
+        # for a new mapping when the images or an EM track contradict the registered model
+        database=f"{RESULTS}/reference/{{phantom}}/database.db",
+        summary=f"{RESULTS}/reference/{{phantom}}/reconstruction.json",
+        images=reference_image_dirs,
     output:
         registration=f"{RESULTS}/reference/{{phantom}}/registration.json",
         model=directory(f"{RESULTS}/reference/{{phantom}}/sfm_ct"),
@@ -51,7 +57,10 @@ rule register:
     params:
         conf={k: v for k, v in config["register"].items() if k != "manual"},
         manual=manual_registration,
-    threads: 1
+        em=reference_em_track_map,
+        frames_root=f"{RESULTS}/frames",
+    # one core, except in a new mapping (register.remap_attempts)
+    threads: 2
     resources:
         mem_mb=4000,
         runtime=30,
@@ -66,6 +75,7 @@ rule accuracy:
         model=f"{RESULTS}/reference/{{phantom}}/sfm_ct",
         mesh=f"{RESULTS}/reference/{{phantom}}/ct_mesh.ply",
         summary=f"{RESULTS}/reference/{{phantom}}/reconstruction.json",
+        registration=f"{RESULTS}/reference/{{phantom}}/registration.json",
         keyframes=f"{RESULTS}/reference/{{phantom}}/keyframes.parquet",
         em=reference_em_tracks,
         gt=reference_gt_poses,

@@ -442,6 +442,37 @@ properties:
         minimum: 0
         maximum: 1
         default: 0.15
+      max_inconsistent_fraction:
+        description: >-
+          The job fails when the piecewise correction leaves more than this share of the SfM
+          points reprojecting off their observations (piecewise_options.max_error_after_px):
+          the model drifted or broke more than the CT wall can correct. Healthy demo models
+          (seeds 1-4): <= 0.10; the misregistered seed-4 phantom-B model: 0.68.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.3
+      max_em_error_mm:
+        description: >-
+          Where the phantom has an EM-tracked reference video, the job fails when its
+          registered keyframes are farther than this (mean, mm) from the tracked positions
+          after a rigid fit on 10 % of them (as accuracy.json's em_pose_error): a piece of the
+          model is misplaced although it fits the CT wall. Healthy demo models: <= 0.56 mm;
+          the misregistered seed-4 phantom-B model: 11.7 mm.
+        type: number
+        exclusiveMinimum: 0
+        default: 3.0
+      remap_attempts:
+        description: >-
+          When the images or an EM track contradict the registered model (the two checks
+          above), map the reference database again with the next mapper seeds, up to this many
+          times, and register the first new model that passes (registration.json "remap").
+          Not with a manual transform (it refers to the first model). Demo seed 4 phantom B:
+          refused (EM 11.7 mm), mapped again with seed 1, accepted (EM 1.5 mm, ground truth
+          0.69 mm mean).
+        type: integer
+        minimum: 0
+        default: 1
       use_fpfh:
         description: Add FPFH + RANSAC global registrations to the rotation hypotheses.
         type: boolean
