@@ -87,6 +87,49 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
     assert not (tmp_path / "r.json").exists()
 
 
+def test_a_model_its_images_contradict_is_mapped_again(run, tmp_path):
+    """Every camera of the reference model turned 8 degrees about a random axis, centres and
+    points kept: the CT wall sees nothing wrong, but after the correction most points
+    reproject far off their observations. The model is refused, the database is mapped again
+    with the next mapper seed (the rule's remap; ~2 min here), and that model passes its
+    checks, its cameras within 1 mm of the truth. (Demo seed 4 phantom B took this path.)"""
+    import numpy as np
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    from calyxcheck.reference import accuracy_main, register_main
+
+    ref = run / "reference" / "phantom-A"
+    rec = pycolmap.Reconstruction(ref / "sfm")
+    rng = np.random.default_rng(0)
+    for img in rec.images.values():
+        c = np.asarray(img.projection_center())
+        axis = rng.normal(size=3)
+        R = Rotation.from_rotvec(np.radians(8.0) * axis / np.linalg.norm(axis)).as_matrix() \
+            @ np.asarray(img.cam_from_world().rotation.matrix())
+        img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+    (tmp_path / "sfm").mkdir()
+    rec.write(tmp_path / "sfm")
+    data = run.parent / "data"
+    em = {"phantom-A_ref1": str(data / "em" / "phantom-A_ref1.tsv")}
+    out_json, out_model = tmp_path / "registration.json", tmp_path / "sfm_ct"
+    result = register_main(str(tmp_path / "sfm"), str(ref / "ct_mesh.ply"), str(out_json), str(out_model),
+                           {}, keyframes=str(ref / "keyframes.parquet"), em_tracks=em,
+                           remap={"database": str(ref / "database.db"), "image_root": str(run / "frames"),
+                                  "summary": str(ref / "reconstruction.json"), "num_threads": 2})
+    remap = result["remap"]
+    assert remap["attempt"] == 1 and remap["seed"] == 1, remap
+    assert "contradicts the images" in remap["refused"][0], remap
+    assert result["checks"]["inconsistent_fraction"] <= 0.3, result["checks"]
+    assert result["checks"]["em"]["phantom-A_ref1"]["mean_mm"] <= 1.5, result["checks"]
+    gt = {v: str(data / "ground_truth" / "poses" / f"{v}.parquet") for v in ("phantom-A_ref1", "phantom-A_ref2")}
+    acc = accuracy_main(str(out_model), str(ref / "ct_mesh.ply"), str(ref / "reconstruction.json"),
+                        str(ref / "keyframes.parquet"), str(tmp_path / "accuracy.json"), em, gt,
+                        registration_json=str(out_json))
+    assert acc["remapped"] == {"seed": 1, "attempt": 1}, acc
+    assert acc["registered_fraction"] >= 0.9 and acc["gt_pose_error_mean_mm"] <= 1.0, acc
+
+
 def test_expert_query_is_localized_against_ground_truth(run):
     ev = _json(run / "evaluation" / "phantom-A_expert.json")
     gt = ev["ground_truth"]

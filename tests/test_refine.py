@@ -130,3 +130,33 @@ def test_refine_removes_smooth_scale_drift():
     assert report["n_breaks"] == 0 and report["n_segments"] >= 6
     assert after.mean() < 0.4 and after.mean() < before.mean() / 3.0, (before.mean(), after.mean())
     assert report["after"]["median_distance_mm"] < report["before"]["median_distance_mm"]
+
+
+def test_an_inconsistent_point_keeps_the_observations_one_correction_explains():
+    """``_split_track`` on a point seen by >= 5 cameras of the synthetic model: with the cameras
+    of the later part of its track (2 of 5) moved 3 mm sideways (a break between two corrections), the
+    point is placed by the correction that explains the most observations (identity, not a
+    3 mm shift) and only the moved cameras' observations are cut; when no correction keeps
+    ``min_kept`` observations nothing changes and None asks the caller to delete the point."""
+    from calyxcheck.refine import _split_track
+
+    rec, _, _ = _drifted_model(np.random.default_rng(3), n_pts=1500)
+    pid = next(p for p, pt in rec.points3D.items() if pt.track.length() >= 5)
+    x = np.asarray(rec.points3D[pid].xyz, float).copy()
+    track = sorted(el.image_id for el in rec.points3D[pid].track.elements)
+    kept = track[:(len(track) + 1) // 2]
+    moved = track[len(kept):]
+    for iid in moved:
+        img = rec.images[iid]
+        R = np.asarray(img.cam_from_world().rotation.matrix())
+        c = np.asarray(img.projection_center()) + R.T @ np.array([3.0, 0.0, 0.0])
+        img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+    shift = np.eye(4)
+    shift[:3, 3] = [0.0, 0.0, 3.0]
+    rec.points3D[pid].xyz = x + 1.0                          # the blend: off for every camera
+    assert _split_track(rec, pid, [shift, shift], x, 8.0, min_kept=len(track)) is None
+    np.testing.assert_allclose(rec.points3D[pid].xyz, x + 1.0)
+    cut = _split_track(rec, pid, [shift, np.eye(4)], x, 8.0)
+    assert cut == len(moved), (cut, len(moved))
+    np.testing.assert_allclose(rec.points3D[pid].xyz, x)
+    assert sorted(el.image_id for el in rec.points3D[pid].track.elements) == kept
