@@ -23,8 +23,11 @@ What the per-video picture (:func:`video_report`, written by :func:`report_main`
 * **Timeline strip** -- x is time over the video (s); one row per calyx, filled in the calyx's
   verdict colour in the frames where it was *in view* (``n_seen / n_vertices >=
   min_view_share``, the visitation stage's rule, read from the visitation table's ``conf``
-  metadata; default 0.1) and lightly tinted where some of it was seen but less than that; the
-  calyx's score and dwell time are at the right. A last row shows the frames whose pose was
+  metadata; default 0.1) and lightly tinted where some of it was seen but less than that; a
+  dark underline (the row's bottom quarter) marks the frames with the scope tip inside the
+  calyx (visibility ``camera_inside``). The calyx's score and the time its visitation rule
+  uses (``inside_s`` in mode ``inside``, else ``dwell_s``) are at the right. A last row shows
+  the frames whose pose was
   estimated (dark), interpolated (light) or not localized (empty).
 
 Units: millimetres (CT frame) and seconds; poses are camera-from-CT (``x_cam = R @ x_ct +
@@ -591,10 +594,11 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
     def xt(tt):
         return tx0 + (np.asarray(tt, np.float64) - t0) / (t1 - t0) * (tx1 - tx0)
 
+    has_inside = "camera_inside" in visibility.column_names
     head = (f"timeline: calyx in view (>= {share_thd:.0%} of its surface seen in the frame); "
-            f"light tint: partly seen")
+            f"light tint: partly seen" + ("; dark underline: scope inside it" if has_inside else ""))
     if _text_size(head, small)[0] > width - 2 * MARGIN_PX:
-        head = f"in view: >= {share_thd:.0%} seen; tint: partly"
+        head = f"in view: >= {share_thd:.0%} seen; tint: partly" + ("; underline: inside" if has_inside else "")
     _put(canvas, head, (MARGIN_PX, tl_top - 8), small, (70, 70, 70))
     frames_sorted = np.sort(poses["frame"].to_numpy(zero_copy_only=False))
     t_of_frame = dict(zip(poses["frame"].to_pylist(), poses["t_s"].to_pylist()))
@@ -606,6 +610,10 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
     vis_frame = visibility["frame"].to_numpy(zero_copy_only=False)
     vis_cid = visibility["calyx_id"].to_numpy(zero_copy_only=False)
     vis_n = visibility["n_seen"].to_numpy(zero_copy_only=False)
+    vis_inside = (visibility["camera_inside"].fill_null(False).to_numpy(zero_copy_only=False)
+                  if has_inside else np.zeros(len(vis_n), bool))
+    strip_h = max(2, row_h // 4)         # the inside underline: the bottom quarter of the row
+    show_inside = conf.get("mode") == "inside"
     rows_geo = {}
     for r, cid in enumerate(ids):
         y0 = tl_top + r * (row_h + row_gap)
@@ -617,18 +625,23 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
         cv2.rectangle(canvas, (tx0, y0), (tx1 - 1, y1 - 1), _bgr((244, 244, 244)), -1)
         sel = vis_cid == cid
         nv = max(n_vert[cid], 1)
-        for f, ns in zip(vis_frame[sel], vis_n[sel]):
+        dark = _bgr(_mix(full, INK_RGB, 0.6))
+        for f, ns, inside in zip(vis_frame[sel], vis_n[sel], vis_inside[sel]):
             i = frame_pos.get(int(f))
             if i is None:
                 continue
-            color = full if ns / nv >= share_thd else tint
-            canvas[y0:y1, cell_x0[i]:cell_x1[i]] = _bgr(color)
+            if ns > 0:
+                color = full if ns / nv >= share_thd else tint
+                canvas[y0:y1, cell_x0[i]:cell_x1[i]] = _bgr(color)
+            if inside:
+                canvas[y1 - strip_h:y1, cell_x0[i]:cell_x1[i]] = dark
         tw = _text_size(_ascii(names[cid]), small)[0]
         _put(canvas, _ascii(names[cid]), (tx0 - 8 - tw, y1 - 3), small, INK_RGB)
         row = vis_rows[cid]
         score = row.get("score") or 0.0
-        dwell = row.get("dwell_s") or 0.0
-        _put(canvas, f"VS {score:.2f}  {dwell:5.1f} s", (tx1 + 8, y1 - 3), small,
+        # the time the visitation rule uses: inside the calyx (mode inside), else in view
+        secs = (row.get("inside_s") if show_inside else row.get("dwell_s")) or 0.0
+        _put(canvas, f"VS {score:.2f}  {secs:5.1f} s", (tx1 + 8, y1 - 3), small,
              _mix(full, INK_RGB, 0.55))
     y0 = tl_top + len(ids) * (row_h + row_gap)
     y1 = y0 + row_h

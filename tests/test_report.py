@@ -249,6 +249,37 @@ def test_timeline_cells_filled_exactly_in_the_planted_frames(world):
     assert sum(loc[7]) > sum(next(iter(estimated)))
 
 
+def test_timeline_underlines_the_frames_with_the_scope_inside(world):
+    """camera_inside in frames 5 and 6 of the visited calyx (in view) and 9 (a row with nothing
+    of it seen, as the visibility stage writes for the enclosing calyx): exactly those cells
+    get the dark underline, and frame 9's cell is not tinted as if part of it were seen."""
+    from calyxcheck.report import INK_RGB, _mix
+
+    vis = world["visibility"]
+    cols = {n: vis[n].to_pylist() for n in vis.column_names}
+    inside = [cid == VISITED and f in (5, 6) for f, cid in zip(cols["frame"], cols["calyx_id"])]
+    cols["camera_inside"] = inside
+    for k, v in (("frame", 9), ("t_s", 9 * DT), ("calyx_id", VISITED), ("n_seen", 0),
+                 ("vertices", []), ("interpolated", False), ("camera_inside", True)):
+        cols[k].append(v)
+    vis = pa.table({f.name: pa.array(cols[f.name], f.type) for f in vis.schema},
+                   schema=vis.schema)
+    layout: dict = {}
+    img = video_report(world["index"], world["poses"], world["visitation"], vis, title="t",
+                       view_px=120, supersample=1, layout=layout)
+    tl = layout["timeline"]
+    y0, y1 = tl["rows"][VISITED]
+
+    def px(f, y):
+        x = tl["x0"] + (f * DT + DT / 2 - tl["t0"]) / (tl["t1"] - tl["t0"]) * (tl["x1"] - tl["x0"])
+        return tuple(int(c) for c in img[y, round(x)])
+
+    dark = tuple(int(c) for c in _mix(STATE_RGB["visited"], INK_RGB, 0.6)[::-1])
+    assert [f for f in range(N_FRAMES) if px(f, y1 - 1) == dark] == [5, 6, 9]
+    assert px(9, (y0 + y1) // 2) == (244, 244, 244)
+    assert px(5, (y0 + y1) // 2) == tuple(int(c) for c in STATE_RGB["visited"][::-1])
+
+
 def test_report_main_writes_the_png(world, tmp_path):
     f = world["files"]
     out = report_main(f["poses"], f["visitation"], f["visibility"], f["ply"], f["labels"],
