@@ -447,7 +447,8 @@ properties:
           The job fails when the piecewise correction leaves more than this share of the SfM
           points reprojecting off their observations (piecewise_options.max_error_after_px):
           the model drifted or broke more than the CT wall can correct. Healthy demo models
-          (seeds 1-4): <= 0.10; the misregistered seed-4 phantom-B model: 0.68.
+          (seeds 1-4): <= 0.10; the misregistered seed-4 phantom-B model: 0.68. With
+          piecewise: false there is no correction and no such check.
         type: number
         minimum: 0
         maximum: 1
@@ -468,8 +469,8 @@ properties:
           above), map the reference database again with the next mapper seeds, up to this many
           times, and register the first new model that passes (registration.json "remap").
           Not with a manual transform (it refers to the first model). Demo seed 4 phantom B:
-          refused (EM 11.7 mm), mapped again with seed 1, accepted (EM 1.5 mm, ground truth
-          0.69 mm mean).
+          refused (68 % of the points inconsistent, EM 11.7 mm), mapped again with seed 1,
+          accepted (15 %, EM 1.0 mm; ground truth 0.44 mm mean).
         type: integer
         minimum: 0
         default: 1
