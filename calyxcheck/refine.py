@@ -86,7 +86,7 @@ DEFAULT_CONF = {
     "anchor_weight_mm": 0.2,        # score penalty per mm of mean break residual (placement)
     "max_error_after_px": 8.0,      # observations reprojecting worse after the correction: cut
     "split_tracks": True,           # ... by re-placing the point (_split_track); False: delete it
-    "split_min_observations": 3,    # ... if it keeps at least this many observations
+    "split_min_observations": 4,    # ... if it keeps at least this many observations
     # A bundle adjustment afterwards undoes part of the correction: a full one re-drifts (demo
     # phantom-A camera error 0.195 -> 0.586 mm); a points-only one (poses fixed) slides the
     # poorly conditioned points along their rays (phantom-B chamfer 0.24 -> 0.50 mm,
@@ -590,7 +590,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
 
 
 def _split_track(rec, pid: int, transforms: list[np.ndarray], x: np.ndarray,
-                 thr_px: float, min_kept: int = 3) -> int | None:
+                 thr_px: float, min_kept: int = 4) -> int | None:
     """Re-place one inconsistent 3D point by the correction of one of its observing segments.
 
     Each similarity of ``transforms`` (the observing segments' ``S_j``, (4, 4)) maps the

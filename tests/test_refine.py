@@ -156,7 +156,7 @@ def test_an_inconsistent_point_keeps_the_observations_one_correction_explains():
     rec.points3D[pid].xyz = x + 1.0                          # the blend: off for every camera
     assert _split_track(rec, pid, [shift, shift], x, 8.0, min_kept=len(track)) is None
     np.testing.assert_allclose(rec.points3D[pid].xyz, x + 1.0)
-    cut = _split_track(rec, pid, [shift, np.eye(4)], x, 8.0)
+    cut = _split_track(rec, pid, [shift, np.eye(4)], x, 8.0, min_kept=3)
     assert cut == len(moved), (cut, len(moved))
     np.testing.assert_allclose(rec.points3D[pid].xyz, x)
     assert sorted(el.image_id for el in rec.points3D[pid].track.elements) == kept
