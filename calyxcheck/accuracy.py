@@ -182,7 +182,9 @@ def em_pose_error(sfm_centres_ct: np.ndarray, em_positions_tracker: np.ndarray,
     -------
     dict
         ``mean_mm``, ``std_mm``, ``median_mm`` of the target frames' errors,
-        ``n_fiducials``, ``n_targets``, ``n_fiducial_inliers``.
+        ``outlier_fraction`` (the share of them farther than ``inlier_mm``: a misplaced piece
+        of the model shows there even when the mean stays small), ``n_fiducials``,
+        ``n_targets``, ``n_fiducial_inliers``.
     """
     sfm = _points(sfm_centres_ct, "sfm_centres_ct", 4)
     em = _points(em_positions_tracker, "em_positions_tracker", 4)
@@ -203,6 +205,7 @@ def em_pose_error(sfm_centres_ct: np.ndarray, em_positions_tracker: np.ndarray,
         "mean_mm": float(err.mean()),
         "std_mm": float(err.std()),
         "median_mm": float(np.median(err)),
+        "outlier_fraction": float(np.mean(err > inlier_mm)),
         "n_fiducials": int(len(fid)),
         "n_targets": int(target.sum()),
         "n_fiducial_inliers": int(inl.sum()),

@@ -74,7 +74,8 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     - **EM** (``em_tracks``: video_id -> EM track of the phantom's EM-tracked reference
       videos, with the keyframe table): the registered keyframes' camera centres against the
       tracked positions, as :func:`calyxcheck.accuracy.em_pose_error` measures them (a rigid
-      fit on 10 % of the frames), mean <= ``max_em_error_mm``.
+      fit on 10 % of the frames), mean <= ``max_em_error_mm`` and at most
+      ``max_em_outlier_fraction`` of them more than 3 mm off.
 
     When one of those two fails and ``remap`` is given (``database``, ``image_root``,
     ``summary``: the reconstruct rule's database, frames folder and reconstruction.json;
@@ -89,7 +90,7 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     import pycolmap
 
     conf = dict(conf)
-    attempts = int(conf.pop("remap_attempts", 1))
+    attempts = int(conf.pop("remap_attempts", 2))
     rec = pycolmap.Reconstruction(sfm_dir)
     try:
         rec, result = _register_model(rec, sfm_dir, mesh_ply, conf, manual, keyframes, em_tracks)
@@ -168,6 +169,7 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     piecewise_conf = conf.pop("piecewise_options", None) or {}
     max_inconsistent = float(conf.pop("max_inconsistent_fraction", 0.3))
     max_em_mm = float(conf.pop("max_em_error_mm", 3.0))
+    max_em_outliers = float(conf.pop("max_em_outlier_fraction", 0.02))
     pts = model_points(rec)
     verts, faces = load_mesh(mesh_ply)
     initial = landmarks = None
@@ -209,13 +211,15 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
         errors = em_errors(rec, pq.read_table(keyframes).to_pylist(), em_tracks)
         result.setdefault("checks", {})["em"] = errors
         for video, e in errors.items():
-            if not e["mean_mm"] <= max_em_mm:
+            if not (e["mean_mm"] <= max_em_mm and e["outlier_fraction"] <= max_em_outliers):
                 raise TrustError(
                     f"{sfm_dir}: the registered model disagrees with the EM track "
                     f"{em_tracks[video]}: its {video} cameras are {e['mean_mm']:.1f} mm (mean; "
                     f"median {e['median_mm']:.1f}) from the tracked positions after a rigid fit "
-                    f"on {e['n_fiducials']} fiducial frames (need <= {max_em_mm:g} mm, "
-                    f"register.max_em_error_mm). A piece of the model is misplaced although it fits "
+                    f"on {e['n_fiducials']} fiducial frames, {100 * e['outlier_fraction']:.1f} % "
+                    f"of them more than 3 mm (need <= {max_em_mm:g} mm, register.max_em_error_mm, "
+                    f"and <= {100 * max_em_outliers:g} %, register.max_em_outlier_fraction). "
+                    f"A piece of the model is misplaced although it fits "
                     f"the CT wall (fitness {result['fitness']:.3f}), or the track is not this "
                     f"video's: allow more new mappings (register.remap_attempts), record the "
                     f"reference again, or give register.manual landmarks")

@@ -69,6 +69,7 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
     checks = _json(ref / "registration.json")["checks"]
     assert checks["inconsistent_fraction"] <= 0.3, checks
     assert checks["em"]["phantom-A_ref1"]["mean_mm"] <= 1.5, checks
+    assert checks["em"]["phantom-A_ref1"]["outlier_fraction"] <= 0.02, checks
     em = run.parent / "data" / "em" / "phantom-A_ref1.tsv"
     lines = em.read_text().splitlines()
     head, rows = lines[0].split("\t"), [line.split("\t") for line in lines[1:]]
@@ -83,7 +84,7 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
                       em_tracks={"phantom-A_ref1": str(bad)})
     text = str(info.value)
     assert f"disagrees with the EM track {bad}" in text, text
-    assert "need <= 3 mm" in text, text
+    assert "need <= 3 mm" in text and "of them more than 3 mm" in text, text
     assert not (tmp_path / "r.json").exists()
 
 

@@ -463,17 +463,26 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 3.0
+      max_em_outlier_fraction:
+        description: >-
+          ... and when more than this share of them are more than 3 mm off (a misplaced piece
+          shows there even when the mean stays small). Healthy demo models: <= 0.003; demo
+          seed 4 phantom B mapped again with seed 1 (1.0 mm mean, registered automatically,
+          but 12 query poses 33 mm off in stage 2 where it was wrong): 0.065.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.02
       remap_attempts:
         description: >-
           When the images or an EM track contradict the registered model (the two checks
           above), map the reference database again with the next mapper seeds, up to this many
           times, and register the first new model that passes (registration.json "remap").
-          Not with a manual transform (it refers to the first model). Demo seed 4 phantom B:
-          refused (68 % of the points inconsistent, EM 11.7 mm), mapped again with seed 1,
-          accepted (15 %, EM 1.0 mm; ground truth 0.44 mm mean).
+          Not with a manual transform (it refers to the first model). Each attempt costs one
+          mapping (~6-9 min for a demo phantom on 2 cores), only where a check failed.
         type: integer
         minimum: 0
-        default: 1
+        default: 2
       use_fpfh:
         description: Add FPFH + RANSAC global registrations to the rotation hypotheses.
         type: boolean
