@@ -130,7 +130,10 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
         mconf = {**rconf, "seed": seed, "num_threads": int(remap.get("num_threads", 1))}
         with tempfile.TemporaryDirectory(dir=Path(remap["database"]).parent) as tmp:
             tmp = Path(tmp)
-            shutil.copy(remap["database"], tmp / "database.db")   # the mapper writes to it
+            db = Path(remap["database"])
+            for suffix in ("", "-wal", "-shm"):    # SQLite's write-ahead log holds pages too
+                if Path(f"{db}{suffix}").is_file():
+                    shutil.copy(f"{db}{suffix}", tmp / f"database.db{suffix}")  # the mapper writes
             (tmp / "models").mkdir()
             models = _map(pycolmap, tmp / "database.db", Path(remap["image_root"]), tmp / "models", mconf)
             if not models:

@@ -542,7 +542,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
     # demo seed 3 phantom B (2-17 of 160-420 points left in some keyframes), where query frames
     # then found no match. Instead the point is put where one observing segment's correction
     # maps it, the one that keeps most observations within the bound, and the others are cut
-    # from its track; a point no segment can place on two of its observations goes.
+    # from its track; a point no segment can place on split_min_observations of them goes.
     thr = float(conf["max_error_after_px"])
     bad = [k for k, pid in enumerate(st["pids"]) if not rec.points3D[pid].error <= thr]
     n_split = n_dropped = n_deleted = 0
