@@ -311,13 +311,11 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     tmp = out_dir / "sfm_models"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    models = _map(pycolmap, db_path, frames_root, tmp, conf)
-    if not models:
+    best, n_models, collapse = map_database(db_path, frames_root, tmp, conf)
+    if best is None:
         raise ReconstructionError(f"{out_dir}: COLMAP reconstructed no model from "
                                   f"{len(keyframes)} keyframes of {', '.join(dict.fromkeys(videos))} "
                                   f"({n_verified} verified pairs)")
-    best = max(models.values(), key=lambda r: r.num_reg_images())
-    best, collapse = recover_collapse(best, db_path, frames_root, tmp, conf)
     timings["mapping_s"] = time.perf_counter() - t
     sfm_dir = out_dir / "sfm"
     shutil.rmtree(sfm_dir, ignore_errors=True)
@@ -344,7 +342,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "n_keyframes": len(keyframes),
         "n_pairs": len(pairs),
         "n_verified_pairs": n_verified,
-        "n_models": len(models),
+        "n_models": n_models,
         "n_registered": len(registered),
         "registered_fraction": frac,
         "n_points": int(best.num_points3D()),
@@ -426,6 +424,22 @@ def collapsed_images(rec, min_depth_ratio: float) -> list[int]:
         return []
     ref = float(np.median(list(depths.values())))
     return sorted(i for i, d in depths.items() if not d >= min_depth_ratio * ref)
+
+
+def map_database(db_path: Path, image_root: Path, work: Path, conf: dict):
+    """COLMAP's mapper on a database with :func:`make_conf` settings, the largest model kept
+    and a scale collapse in it recovered (:func:`recover_collapse`), in the folder ``work``.
+
+    Returns ``(model or None when the mapper made none, number of models, collapse summary or
+    None)``. The mapper writes to the database; pass a copy to keep the original unchanged."""
+    import pycolmap
+
+    models = _map(pycolmap, db_path, image_root, work, conf)
+    if not models:
+        return None, 0, None
+    best = max(models.values(), key=lambda r: r.num_reg_images())
+    best, collapse = recover_collapse(best, db_path, image_root, work, conf)
+    return best, len(models), collapse
 
 
 def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dict):

@@ -117,9 +117,7 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
     one's) until one registers and passes the checks -> (model in CT, result)."""
     import tempfile
 
-    import pycolmap
-
-    from .reconstruction import _map, recover_collapse
+    from .reconstruction import map_database
 
     rconf = json.loads(Path(remap["summary"]).read_text())["conf"]
     errors = [str(first)]
@@ -135,13 +133,11 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
                 if Path(f"{db}{suffix}").is_file():
                     shutil.copy(f"{db}{suffix}", tmp / f"database.db{suffix}")  # the mapper writes
             (tmp / "models").mkdir()
-            models = _map(pycolmap, tmp / "database.db", Path(remap["image_root"]), tmp / "models", mconf)
-            if not models:
+            rec, _, collapse = map_database(tmp / "database.db", Path(remap["image_root"]),
+                                            tmp / "models", mconf)
+            if rec is None:
                 errors.append(f"mapping with seed {seed} gave no model")
                 continue
-            rec = max(models.values(), key=lambda r: r.num_reg_images())
-            rec, collapse = recover_collapse(rec, tmp / "database.db", Path(remap["image_root"]),
-                                             tmp / "models", mconf)
             n_reg, reproj = rec.num_reg_images(), float(rec.compute_mean_reprojection_error())
             try:
                 rec, result = _register_model(rec, f"{sfm_dir} (mapped again, seed {seed})", mesh_ply,
