@@ -120,15 +120,15 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
     from .reconstruction import map_database
 
     rconf = json.loads(Path(remap["summary"]).read_text())["conf"]
+    db = Path(remap["database"])
     errors = [str(first)]
     for k in range(1, attempts + 1):
         seed = int(rconf.get("seed", 0)) + k
         log.warning("%s\n-> mapping the reference database again with mapper seed %d (attempt %d "
                     "of %d, register.remap_attempts)", errors[-1], seed, k, attempts)
         mconf = {**rconf, "seed": seed, "num_threads": int(remap.get("num_threads", 1))}
-        with tempfile.TemporaryDirectory(dir=Path(remap["database"]).parent) as tmp:
+        with tempfile.TemporaryDirectory(dir=db.parent) as tmp:
             tmp = Path(tmp)
-            db = Path(remap["database"])
             for suffix in ("", "-wal", "-shm"):    # SQLite's write-ahead log holds pages too
                 if Path(f"{db}{suffix}").is_file():
                     shutil.copy(f"{db}{suffix}", tmp / f"database.db{suffix}")  # the mapper writes
