@@ -16,6 +16,7 @@ wants them +0.5, which :mod:`calyxcheck.reconstruction` adds when writing.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -106,20 +107,34 @@ def resolve_auto(features: str, matcher: str, cuda: bool | None = None) -> tuple
 
 
 class SiftExtractor:
-    """OpenCV SIFT converted to RootSIFT, on a CLAHE-equalised image, inside the mask."""
+    """OpenCV SIFT converted to RootSIFT, on a CLAHE-equalised image, inside the mask.
+
+    Safe to call from several threads: each thread gets its own OpenCV SIFT and CLAHE objects
+    (a shared CLAHE object gives wrong images when two threads apply it at once: 164 of 300
+    demo frames differed on 2 threads).
+    """
 
     def __init__(self, conf: dict | None = None):
         self.conf = make_conf(conf)
-        self._sift = cv2.SIFT_create(nfeatures=int(self.conf["max_keypoints"]),
-                                     contrastThreshold=float(self.conf["contrast_threshold"]),
-                                     edgeThreshold=float(self.conf["edge_threshold"]))
-        clip = float(self.conf["clahe_clip"])
-        self._clahe = cv2.createCLAHE(clipLimit=clip, tileGridSize=(4, 4)) if clip > 0 else None
+        self._local = threading.local()
+
+    def _tools(self):
+        """This thread's (SIFT, CLAHE or None)."""
+        tools = getattr(self._local, "tools", None)
+        if tools is None:
+            sift = cv2.SIFT_create(nfeatures=int(self.conf["max_keypoints"]),
+                                   contrastThreshold=float(self.conf["contrast_threshold"]),
+                                   edgeThreshold=float(self.conf["edge_threshold"]))
+            clip = float(self.conf["clahe_clip"])
+            clahe = cv2.createCLAHE(clipLimit=clip, tileGridSize=(4, 4)) if clip > 0 else None
+            tools = self._local.tools = (sift, clahe)
+        return tools
 
     def __call__(self, grey: np.ndarray, mask: np.ndarray | None = None) -> Features:
         """grey : (h, w) uint8; mask : (h, w) uint8, 255 where features may be detected."""
-        img = self._clahe.apply(grey) if self._clahe is not None else grey
-        kps, desc = self._sift.detectAndCompute(img, mask)
+        sift, clahe = self._tools()
+        img = clahe.apply(grey) if clahe is not None else grey
+        kps, desc = sift.detectAndCompute(img, mask)
         size = (int(grey.shape[1]), int(grey.shape[0]))
         if desc is None or len(kps) == 0:
             return Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32),

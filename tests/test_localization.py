@@ -289,20 +289,18 @@ def test_threaded_feature_extraction_gives_the_same_poses(world, index, referenc
     frames[1] = (frames[1][0], frames[1][1], None)     # a blurred frame goes through untouched
     single = localize_video(index, frames, CAM, mask, {}, inside=ph.inside, workers=1)
     threaded = localize_video(index, frames, CAM, mask, {}, inside=ph.inside, workers=2)
-    # the same decisions, and the same poses up to numerical noise: OpenCV's and the BLAS's
-    # threads may order sums differently (a run on a loaded machine differed in the last bits,
-    # one during a fresh-clone test beside two pipelines by more than 1e-6), so the poses are
-    # compared as camera centres (mm) and rotations (degrees)
+    # the same decisions and poses: extraction depends on the frame alone (each thread has its
+    # own OpenCV objects; a shared CLAHE once made threaded runs differ by up to 0.01 mm), and
+    # BLAS runs on one thread either way
     a, b = single.to_pandas(), threaded.to_pandas()
-    exact = ["frame", "t_s", "localized", "reason", "interpolated"]
+    exact = ["frame", "t_s", "localized", "reason", "interpolated", "n_inliers"]
     assert a[exact].equals(b[exact]), a[exact].compare(b[exact])
     qt = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"]
     loc = a["localized"].to_numpy()
     (Ra, ta), (Rb, tb) = (qt_to_pose(t[qt].to_numpy()[loc]) for t in (a, b))
     centre_mm = np.linalg.norm(camera_center(Ra, ta) - camera_center(Rb, tb), axis=1)
     angle_deg = np.degrees(np.arccos(np.clip((np.einsum("nij,nij->n", Ra, Rb) - 1) / 2, -1, 1)))
-    assert centre_mm.max() < 0.01 and angle_deg.max() < 0.01, (centre_mm.max(), angle_deg.max())
-    assert (np.abs(a["n_inliers"] - b["n_inliers"]) <= 2).all()
+    assert centre_mm.max() < 1e-6 and angle_deg.max() < 1e-4, (centre_mm.max(), angle_deg.max())
     assert threaded["reason"][1].as_py() == "blurred"
 
     def broken():
