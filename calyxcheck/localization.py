@@ -47,14 +47,12 @@ COLMAP's +0.5 offset is added only where pycolmap is called.
 
 from __future__ import annotations
 
-import collections
 import itertools
 import json
 import logging
 import math
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,6 +75,7 @@ from .features import (
 from .features import make_conf as feature_conf
 from .io import atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
+from .threads import ordered_map, own_threads_only
 
 __all__ = [
     "DEFAULT_CONF",
@@ -625,39 +624,6 @@ class _Extracted:
     global_descriptor: np.ndarray | None = None
 
 
-def _prefetch(items: Iterable, fn: Callable, workers: int, depth: int = 6):
-    """Yield ``(item, fn(item[2]))`` for ``item`` in ``items``, in order, with ``fn`` run by
-    ``workers`` threads up to ``depth`` items ahead (and skipped when ``item[2]`` is None).
-
-    OpenCV's SIFT and NumPy's BLAS products release the GIL, so the features of the next
-    frames are extracted on the other cores while the calling thread matches the current one.
-    ``items`` is advanced in the calling thread; an exception in ``fn`` is raised here, at its
-    item.
-    """
-    pending: collections.deque = collections.deque()
-    it = iter(items)
-    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="localize-features")
-
-    def top_up() -> None:
-        while len(pending) < depth:
-            item = next(it, _END)
-            if item is _END:
-                return
-            pending.append((item, None if item[2] is None else pool.submit(fn, item[2])))
-
-    try:
-        top_up()
-        while pending:
-            item, fut = pending.popleft()
-            top_up()
-            yield item, None if fut is None else fut.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-_END = object()
-
-
 class _Localizer:
     """Per-frame steps 1-4 against one index (stateless between frames except the timers)."""
 
@@ -911,34 +877,38 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     t_start = time.perf_counter()
     every = max(1, (n_frames or 1000) // 10)
     k = 0
-    stream = _prefetch(frames, lambda g: loc.extract(np.asarray(g)), workers) if workers >= 2 else \
+    # the features of the next frames are extracted by the workers while this thread matches
+    stream = ordered_map(lambda item: None if item[2] is None else loc.extract(np.asarray(item[2])),
+                         frames, workers, depth=6, name="localize-features") if workers >= 2 else \
         ((item, None) for item in frames)
-    for k, ((frame, t_s, grey), extracted) in enumerate(stream, start=1):
-        if grey is None:
-            res = _FrameResult("blurred")
-        else:
-            res = loc(extracted if extracted is not None else np.asarray(grey), last_c)
-        if res.reason is None:
-            c = camera_center(res.R, res.t)
-            if outside_mesh(c, inside)[0]:
-                res.reason = "outside_mesh"
-            elif too_fast(c, float(t_s), last_c, last_t, conf["max_speed_mm_s"], conf["floor_mm"]):
-                res.reason = "too_fast"
+    # BLAS on one thread: the parallelism is the frame pipeline's (calyxcheck.threads)
+    with own_threads_only(opencv=False):
+        for k, ((frame, t_s, grey), extracted) in enumerate(stream, start=1):
+            if grey is None:
+                res = _FrameResult("blurred")
             else:
-                last_c, last_t = c, float(t_s)
-        rows["frame"].append(int(frame))
-        rows["t_s"].append(float(t_s))
-        rows["localized"].append(res.reason is None)
-        rows["reason"].append(res.reason)
-        qt = pose_to_qt(res.R, res.t)[0] if res.reason is None else np.full(7, np.nan)
-        for name, v in zip(_QT, qt):
-            rows[name].append(float(v))
-        rows["n_inliers"].append(int(res.n_inliers))
-        rows["interpolated"].append(False)
-        if k % every == 0:
-            done = np.mean(rows["localized"])
-            log.info("localized %d/%s frames (%.0f %% so far)", k, n_frames if n_frames else "?",
-                     100 * done)
+                res = loc(extracted if extracted is not None else np.asarray(grey), last_c)
+            if res.reason is None:
+                c = camera_center(res.R, res.t)
+                if outside_mesh(c, inside)[0]:
+                    res.reason = "outside_mesh"
+                elif too_fast(c, float(t_s), last_c, last_t, conf["max_speed_mm_s"], conf["floor_mm"]):
+                    res.reason = "too_fast"
+                else:
+                    last_c, last_t = c, float(t_s)
+            rows["frame"].append(int(frame))
+            rows["t_s"].append(float(t_s))
+            rows["localized"].append(res.reason is None)
+            rows["reason"].append(res.reason)
+            qt = pose_to_qt(res.R, res.t)[0] if res.reason is None else np.full(7, np.nan)
+            for name, v in zip(_QT, qt):
+                rows[name].append(float(v))
+            rows["n_inliers"].append(int(res.n_inliers))
+            rows["interpolated"].append(False)
+            if k % every == 0:
+                done = np.mean(rows["localized"])
+                log.info("localized %d/%s frames (%.0f %% so far)", k, n_frames if n_frames else "?",
+                         100 * done)
     elapsed = time.perf_counter() - t_start
     cols = {f.name: np.array(rows[f.name], dtype=object if f.name == "reason" else
                              f.type.to_pandas_dtype()) for f in POSES_SCHEMA}

@@ -17,9 +17,10 @@ Order-invariant SfM over the frames of all reference videos of one phantom, as i
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
@@ -32,15 +33,18 @@ import pyarrow.parquet as pq
 from .camera import Camera
 from .features import (
     Features,
+    NNRatioMatcher,
     colmap_descriptor_type,
     encode_descriptors,
     make_extractor,
     make_matcher,
     match,
+    normalized_keypoints,
     verify_pair,
 )
 from .io import atomic_write_json, atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
+from .threads import ordered_map, own_threads_only
 
 log = logging.getLogger(__name__)
 
@@ -129,12 +133,14 @@ def feature_mask(mask_path: Path, erode_px: int = 4) -> np.ndarray:
 
 def select_keyframes(fs: FrameSet, extractor, conf: dict,
                      describe: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                     ) -> list[Keyframe]:
+                     workers: int = 1) -> list[Keyframe]:
     """The keyframes of one video, in video order, with their features.
 
     ``describe`` (grey image, feature mask) -> (D,) global descriptor, e.g. a
     :class:`calyxcheck.netvlad.NetVLADDescriptor`: called on each keyframe's image (read once
     for both) and kept as :attr:`Keyframe.global_descriptor`; None leaves that None.
+    ``workers`` >= 2: the frames are read and their features extracted that many frames at a
+    time in threads (:func:`calyxcheck.threads.ordered_map`); the keyframes are the same.
     """
     table = pq.read_table(fs.table)
     frames = table["frame"].to_numpy()
@@ -146,28 +152,37 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict,
     last: Features | None = None
     since = 0
     rel = Path(fs.image_dir).parent.name + "/" + Path(fs.image_dir).name
-    for frame, name, s in zip(frames, files, sharp):
-        since += 1
+
+    def read_and_extract(item) -> tuple[np.ndarray, Features] | None:
+        _, name, s = item
         if s < cut:
-            continue
+            return None
         grey = cv2.imread(str(Path(fs.image_dir) / name), cv2.IMREAD_GRAYSCALE)
         if grey is None:
             raise ReconstructionError(f"{Path(fs.image_dir) / name}: cannot read frame image")
-        f = extractor(grey, mask)
-        if len(f) < 20:
-            continue
-        keep = last is None or since >= conf["max_keyframe_gap"]
-        if not keep:
-            m = match(last.descriptors, f.descriptors)
-            if len(m) < 30:
-                keep = True  # the view changed a lot: keep it so the chain is not broken
-            else:
-                flow = np.linalg.norm(last.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
-                keep = float(np.median(flow)) >= conf["min_flow_px"]
-        if keep:
-            g = None if describe is None else np.asarray(describe(grey, mask), np.float32)
-            out.append(Keyframe(f"{rel}/{name}", int(frame), f, g))
-            last, since = f, 0
+        return grey, extractor(grey, mask)
+
+    with own_threads_only(opencv=workers >= 2):
+        for (frame, name, _), done in ordered_map(read_and_extract, zip(frames, files, sharp),
+                                                  workers, name="keyframes"):
+            since += 1
+            if done is None:
+                continue
+            grey, f = done
+            if len(f) < 20:
+                continue
+            keep = last is None or since >= conf["max_keyframe_gap"]
+            if not keep:
+                m = match(last.descriptors, f.descriptors)
+                if len(m) < 30:
+                    keep = True  # the view changed a lot: keep it so the chain is not broken
+                else:
+                    flow = np.linalg.norm(last.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
+                    keep = float(np.median(flow)) >= conf["min_flow_px"]
+            if keep:
+                g = None if describe is None else np.asarray(describe(grey, mask), np.float32)
+                out.append(Keyframe(f"{rel}/{name}", int(frame), f, g))
+                last, since = f, 0
     log.info("%s: %d keyframes of %d frames (median %d features)", fs.video_id, len(out), len(frames),
              int(np.median([len(k.features) for k in out])) if out else 0)
     return out
@@ -245,7 +260,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     n_frames = 0
     for fs in frame_sets:
         n_frames += pq.read_metadata(fs.table).num_rows
-        kf = select_keyframes(fs, extractor, conf, describe)
+        kf = select_keyframes(fs, extractor, conf, describe, workers=_workers(conf["num_threads"]))
         keyframes += kf
         videos += [fs.video_id] * len(kf)
     if len(keyframes) < 10:
@@ -285,17 +300,14 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         db.write_keypoints(ids[name], kp)
         db.write_descriptors(ids[name], pycolmap.FeatureDescriptors(
             colmap_descriptor_type(ftype), encode_descriptors(f.descriptors, ftype)))
-    matcher = make_matcher(extractor.conf)
     n_verified = 0
-    for k, (i, j) in enumerate(pairs):
-        fi, fj = keyframes[i].features, keyframes[j].features
-        m = matcher(fi, fj)
+    pair_results = match_pairs([k.features for k in keyframes], pairs, make_matcher(extractor.conf),
+                               camera, conf, workers=_workers(conf["num_threads"]))
+    for k, ((i, j), (m, geometry)) in enumerate(zip(pairs, pair_results)):
         if len(m) >= conf["min_matches"]:
             id1, id2 = ids[names[i]], ids[names[j]]
             db.write_matches(id1, id2, m.astype(np.uint32))
-            # OpenCV's USAC essential-matrix RANSAC on undistorted points, ~10x faster here than
-            # COLMAP's verification; COLMAP's mappers read the inliers and E from the database
-            inl, E, R_rel, t_rel = verify_pair(fi.keypoints, fj.keypoints, m, camera, conf["ransac_px"])
+            inl, E, R_rel, t_rel = geometry
             if inl.sum() >= conf["min_inliers"]:
                 db.write_two_view_geometry(id1, id2, pycolmap.TwoViewGeometry(
                     config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
@@ -371,6 +383,56 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
             f"(minimum {100 * conf['min_registered_fraction']:.0f} %); the reference videos may be too "
             f"blurred or too fast, or need more pairs (reconstruct.retrieval_k)")
     return summary
+
+
+def _workers(num_threads: int) -> int:
+    """COLMAP's thread convention (<= 0: all cores) -> a thread count."""
+    return int(num_threads) if int(num_threads) > 0 else (os.cpu_count() or 1)
+
+
+def match_pairs(features: list[Features], pairs: list[tuple[int, int]], matcher, camera: Camera,
+                conf: dict, workers: int = 1, chunk: int = 32) -> Iterator[tuple[np.ndarray, tuple]]:
+    """Match and verify image pairs -> per pair, in order, ``(matches (k, 2) int32,
+    (inliers (k,) bool, E, R, t))`` as :func:`~calyxcheck.features.verify_pair` returns them
+    (no verification below ``conf['min_matches']`` matches: inliers all False).
+
+    features : per image; pairs : (i, j) indices into it. With ``workers`` >= 2 and the
+    nn-ratio matcher, chunks of ``chunk`` pairs run in that many threads (NumPy's product and
+    OpenCV's RANSAC release the GIL; BLAS and OpenCV are held to one thread each meanwhile,
+    :mod:`calyxcheck.threads`), at most ``2 * workers`` chunks ahead; the results are the same
+    as with one worker.
+    LightGlue runs in the calling thread (torch has its own threads).
+    """
+    # undistorted normalized keypoints once per image, not twice per pair (~1.5 ms per call)
+    normalized: dict[int, np.ndarray] = {}
+
+    def norm(i: int) -> np.ndarray:
+        if i not in normalized:
+            normalized[i] = normalized_keypoints(camera, features[i].keypoints)
+        return normalized[i]
+
+    def one(i: int, j: int) -> tuple[np.ndarray, tuple]:
+        fi, fj = features[i], features[j]
+        m = matcher(fi, fj)
+        if len(m) < conf["min_matches"]:
+            return m, (np.zeros(len(m), bool), None, np.eye(3), np.zeros(3))
+        # OpenCV's USAC essential-matrix RANSAC on undistorted points, ~10x faster here than
+        # COLMAP's verification; COLMAP's mappers read the inliers and E from the database
+        return m, verify_pair(fi.keypoints, fj.keypoints, m, camera, conf["ransac_px"],
+                              normalized=(norm(i), norm(j)))
+
+    if workers < 2 or not isinstance(matcher, NNRatioMatcher):
+        for i, j in pairs:
+            yield one(i, j)
+        return
+    for i in sorted({i for pair in pairs for i in pair}):  # filled here: the threads only read
+        norm(i)
+
+    blocks = (pairs[k:k + chunk] for k in range(0, len(pairs), chunk))
+    with own_threads_only():
+        for _, results in ordered_map(lambda block: [one(i, j) for i, j in block], blocks, workers,
+                                      depth=2 * workers, name="match"):
+            yield from results
 
 
 def _netvlad(conf: dict, features_conf: dict):

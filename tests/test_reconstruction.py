@@ -4,6 +4,7 @@ frames of a synthetic phantom with known poses."""
 from __future__ import annotations
 
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -12,12 +13,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from calyxcheck.camera import Camera, camera_center
-from calyxcheck.features import make_extractor, match, verify_pair
+from calyxcheck.features import make_extractor, make_matcher, match, verify_pair
 from calyxcheck.reconstruction import (
     FrameSet,
     ReconstructionError,
     collapsed_images,
     make_pairs,
+    match_pairs,
     reconstruct,
     recover_collapse,
 )
@@ -101,6 +103,41 @@ def test_match_is_mutual_and_respects_the_ratio():
     # a duplicate descriptor makes its match ambiguous: the ratio test drops it
     b2 = np.concatenate([b, b[:1]])
     assert len(match(a, b2)) == 299
+
+
+def test_sift_extractor_is_safe_in_threads(world, mask):
+    """One extractor called from 2 threads at once (the localize and reconstruct workers) gives
+    exactly the features of one thread: with one shared OpenCV CLAHE object, 164 of 300 demo
+    frames came out of it differently."""
+    _, scene, tr = world
+    ex = make_extractor({})
+    greys = [cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY) for i in range(400, 480, 10)]
+    one = [ex(g, mask) for g in greys]
+    with ThreadPoolExecutor(2) as pool:
+        two = list(pool.map(lambda k: ex(greys[k % len(greys)], mask), range(20 * len(greys))))
+    for k, f in enumerate(two):
+        ref = one[k % len(greys)]
+        assert np.array_equal(f.keypoints, ref.keypoints) and np.array_equal(f.descriptors, ref.descriptors), k
+
+
+def test_threaded_pair_matching_gives_what_one_thread_gives(world, mask):
+    """reconstruct's matching and verification in 2 threads (chunks of 3 pairs, so that the
+    chunks finish out of order) returns the same matches, inliers and relative poses, in pair
+    order, as one thread."""
+    _, scene, tr = world
+    ex = make_extractor({})
+    feats = [ex(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask) for i in range(300, 336, 3)]
+    pairs = [(i, j) for i in range(len(feats)) for j in range(i + 1, min(len(feats), i + 4))]
+    conf = {"min_matches": 15, "ransac_px": 1.0}
+    one = list(match_pairs(feats, pairs, make_matcher({}), CAM, conf, workers=1))
+    two = list(match_pairs(feats, pairs, make_matcher({}), CAM, conf, workers=2, chunk=3))
+    assert len(one) == len(two) == len(pairs)
+    assert sum(int(g[0].sum()) >= 15 for _, g in one) >= len(pairs) // 2, "too few verified pairs to compare"
+    for (m1, g1), (m2, g2) in zip(one, two):
+        np.testing.assert_array_equal(m1, m2)
+        np.testing.assert_array_equal(g1[0], g2[0])
+        np.testing.assert_allclose(g1[2], g2[2], atol=1e-12)
+        np.testing.assert_allclose(g1[3], g2[3], atol=1e-12)
 
 
 def test_vlad_retrieves_temporal_neighbours(world, mask):
