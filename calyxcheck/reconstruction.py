@@ -258,9 +258,10 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     keyframes: list[Keyframe] = []
     videos: list[str] = []
     n_frames = 0
+    workers = _workers(conf["num_threads"])
     for fs in frame_sets:
         n_frames += pq.read_metadata(fs.table).num_rows
-        kf = select_keyframes(fs, extractor, conf, describe, workers=_workers(conf["num_threads"]))
+        kf = select_keyframes(fs, extractor, conf, describe, workers=workers)
         keyframes += kf
         videos += [fs.video_id] * len(kf)
     if len(keyframes) < 10:
@@ -302,7 +303,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
             colmap_descriptor_type(ftype), encode_descriptors(f.descriptors, ftype)))
     n_verified = 0
     pair_results = match_pairs([k.features for k in keyframes], pairs, make_matcher(extractor.conf),
-                               camera, conf, workers=_workers(conf["num_threads"]))
+                               camera, conf, workers=workers)
     for k, ((i, j), (m, geometry)) in enumerate(zip(pairs, pair_results)):
         if len(m) >= conf["min_matches"]:
             id1, id2 = ids[names[i]], ids[names[j]]
@@ -398,18 +399,16 @@ def match_pairs(features: list[Features], pairs: list[tuple[int, int]], matcher,
 
     features : per image; pairs : (i, j) indices into it. With ``workers`` >= 2 and the
     nn-ratio matcher, chunks of ``chunk`` pairs run in that many threads (NumPy's product and
-    OpenCV's RANSAC release the GIL; BLAS and OpenCV are held to one thread each meanwhile,
+    OpenCV's RANSAC release the GIL; OpenCV is held to one thread meanwhile, and BLAS always,
     :mod:`calyxcheck.threads`), at most ``2 * workers`` chunks ahead; the results are the same
-    as with one worker.
-    LightGlue runs in the calling thread (torch has its own threads).
+    as with one worker. LightGlue runs in the calling thread (torch has its own threads).
     """
-    # undistorted normalized keypoints once per image, not twice per pair (~1.5 ms per call)
-    normalized: dict[int, np.ndarray] = {}
-
-    def norm(i: int) -> np.ndarray:
-        if i not in normalized:
-            normalized[i] = normalized_keypoints(camera, features[i].keypoints)
-        return normalized[i]
+    if not isinstance(matcher, NNRatioMatcher):
+        workers = 1
+    # undistorted normalized keypoints once per image, not twice per pair (~1.5 ms per call);
+    # all of them before the threads start, which then only read them
+    normalized = {i: normalized_keypoints(camera, features[i].keypoints)
+                  for i in sorted({i for pair in pairs for i in pair})}
 
     def one(i: int, j: int) -> tuple[np.ndarray, tuple]:
         fi, fj = features[i], features[j]
@@ -419,17 +418,10 @@ def match_pairs(features: list[Features], pairs: list[tuple[int, int]], matcher,
         # OpenCV's USAC essential-matrix RANSAC on undistorted points, ~10x faster here than
         # COLMAP's verification; COLMAP's mappers read the inliers and E from the database
         return m, verify_pair(fi.keypoints, fj.keypoints, m, camera, conf["ransac_px"],
-                              normalized=(norm(i), norm(j)))
-
-    if workers < 2 or not isinstance(matcher, NNRatioMatcher):
-        for i, j in pairs:
-            yield one(i, j)
-        return
-    for i in sorted({i for pair in pairs for i in pair}):  # filled here: the threads only read
-        norm(i)
+                              normalized=(normalized[i], normalized[j]))
 
     blocks = (pairs[k:k + chunk] for k in range(0, len(pairs), chunk))
-    with own_threads_only():
+    with own_threads_only(opencv=workers >= 2):
         for _, results in ordered_map(lambda block: [one(i, j) for i, j in block], blocks, workers,
                                       depth=2 * workers, name="match"):
             yield from results
