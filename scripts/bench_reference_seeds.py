@@ -4,8 +4,9 @@ For each seed, a synthetic cohort is generated and the workflow's stage 1 runs o
 (frames, calibration, mesh, reference SfM, automatic CT registration, accuracy:
 ``snakemake reference``). The registration counts as a success when the registered
 reference cameras are within ``--max-error-mm`` of their ground truth (mean, CT frame, no
-fitting). Prints one line per seed and the counts (right; refused, which a lab sees; accepted
-although wrong, which it does not); with ``--json`` also writes them.
+fitting). Prints one line per phantom and the counts (right; refused, which a lab sees; accepted
+although wrong, which it does not; seeds with every phantom right, the issue's measure); with
+``--json`` also writes the rows.
 
     .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo]
 
@@ -75,25 +76,32 @@ def main() -> int:
 
     rows = []
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
-          f"{'gt mean':>8} {'wall s':>7}  result")
+          f"{'gt mean':>8} {'EM mean':>8} {'wall s':>7}  result")
     for seed in _seeds(args.seeds):
         for r in run_seed(args.out, seed, args.preset, args.cores):
             rows.append(r)
             if "error" in r:
-                print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} "
+                print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} {'':>8} "
                       f"{r['wall_s']:>7.0f}  FAILED: {r['error']}", flush=True)
                 continue
             ok = r.get("gt_pose_error_mean_mm", float("inf")) <= args.max_error_mm
             r["success"] = ok
             print(f"{seed:>4} {r['phantom']:<12} {r['registered_fraction']:>8.3f} "
                   f"{r['chamfer_mean_mm']:>8.3f} {r['hausdorff99_mm']:>7.2f} "
-                  f"{r.get('gt_pose_error_mean_mm', float('nan')):>8.3f} {r['wall_s']:>7.0f}  "
-                  f"{'ok' if ok else 'FAILED'}", flush=True)
+                  f"{r.get('gt_pose_error_mean_mm', float('nan')):>8.3f} "
+                  f"{r.get('em_pose_error_mean_mm', float('nan')):>8.3f} {r['wall_s']:>7.0f}  "
+                  f"{'ok' if ok else 'FAILED'}"
+                  + (f" (mapped again, seed {r['remapped']['seed']})" if r.get("remapped") else ""),
+                  flush=True)
     n_ok = sum(bool(r.get("success")) for r in rows)
     n_failed = sum("error" in r for r in rows)
     print(f"automatic registration within {args.max_error_mm} mm: {n_ok} of {len(rows)} "
           f"reference models; {n_failed} refused (a job failed: the trust checks or an "
           f"earlier step), {len(rows) - n_ok - n_failed} accepted although wrong (silent)")
+    by_seed: dict[int, bool] = {}
+    for r in rows:
+        by_seed[r["seed"]] = by_seed.get(r["seed"], True) and bool(r.get("success"))
+    print(f"seeds with every phantom's registration right: {sum(by_seed.values())} of {len(by_seed)}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0 if rows and n_ok == len(rows) else 1
