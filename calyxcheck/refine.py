@@ -71,6 +71,10 @@ DEFAULT_CONF = {
     "max_scale_change": 1.5,        # a placement hypothesis whose scale runs this far is dropped
     "iterations": 40,               # joint segment iterations (at most)
     "tolerance_mm": 0.002,          # ... stopping when no camera centre moves more than this
+    # before those iterations, each segment fitted alone at other scales (_search_segment_scales)
+    "segment_scales_search": True,
+    "search_scale_factors": [1.25, 1.5, 0.8, 0.667],   # x the current scale, about its cameras
+    "search_margin": 0.8,           # kept if its median wall distance < this x the unscaled one's
     "min_track": 3,                 # 3D points used against the wall: track length ...
     "max_error_px": 2.0,            # ... and reprojection error
     "voxel_mm": 0.5,                # points thinned to one per voxel (after the first mapping)
@@ -330,6 +334,46 @@ def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_ds
     return (best[1] if T is None else T), best[2]
 
 
+def _search_segment_scales(wall: _Wall, Xs: list[np.ndarray], T_seg: list[np.ndarray],
+                           seg_cams: list[np.ndarray], conf: dict) -> dict:
+    """Start a segment at another scale where that fits the wall markedly better (in place).
+
+    The SfM model can shrink a stretch within a few keyframes (demo seed 6 phantom B, a calyx
+    both reference videos visit once: ~1/1.5 of the scale elsewhere, consistent in itself).
+    Started from the global similarity, the joint refinement then settles in a local minimum,
+    scaling those segments *down* (0.80-0.94) where the truth needs 1.46-1.58, 3-6 mm off,
+    although the right scale puts their points closer to the wall (0.11-0.14 against
+    0.22-0.55 mm, median). So each segment's points are fitted alone (ICP with scale, the
+    placement's cut-offs) from its current similarity scaled by each of
+    ``search_scale_factors`` about its cameras' centroid; the best fit replaces the start when
+    its median wall distance is below ``search_margin`` x that of the unscaled fit. The joint
+    refinement then reconciles neighbours.
+
+    Xs : per segment (n_j, 3) points, mm, in the model's frame; T_seg : per segment 4x4
+    similarity; seg_cams : per segment (m_j, 3) camera centres. Returns a report:
+    ``changed`` lists (segment, factor, median mm unscaled, median mm chosen).
+    """
+    empty = np.zeros((0, 3))
+    changed = []
+    for j, X in enumerate(Xs):
+        if len(X) < conf["min_points"]:
+            continue
+        c = apply_similarity(T_seg[j], seg_cams[j]).mean(axis=0)
+        fits = {}
+        for f in [1.0] + [float(f) for f in conf["search_scale_factors"] if float(f) != 1.0]:
+            T = _anchored_icp(wall, X, _sim(f, np.eye(3), c - f * c) @ T_seg[j], empty, empty,
+                              conf, int(conf["place_iterations"]), conf["place_distances_mm"])
+            if T is not None:
+                fits[f] = (float(np.median(np.abs(wall.signed(apply_similarity(T, X))))), T)
+        if 1.0 not in fits or len(fits) < 2:
+            continue
+        f = min(fits, key=lambda k: fits[k][0])
+        if f != 1.0 and fits[f][0] < conf["search_margin"] * fits[1.0][0]:
+            T_seg[j] = fits[f][1]
+            changed.append((j, f, round(fits[1.0][0], 3), round(fits[f][0], 3)))
+    return {"n_changed": len(changed), "changed": changed}
+
+
 # ---------------------------------------------------------------------- the stage
 def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, keyframes_table,
                      conf: dict | None = None):
@@ -464,6 +508,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
         for me, other in ((a, b), (b, a)):
             for j, _ in img_segs[me]:
                 brk[j].append((me, other))
+    if conf["segment_scales_search"]:
+        report["segment_search"] = _search_segment_scales(wall, Xs, T_seg, seg_cams, conf)
     n_iter, moved = 0, math.inf
     for n_iter in range(1, int(conf["iterations"]) + 1):
         Y = [apply_similarity(T_seg[j], Xs[j]) for j in range(nseg)]
