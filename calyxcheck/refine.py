@@ -346,8 +346,9 @@ def _search_segment_scales(wall: _Wall, Xs: list[np.ndarray], T_seg: list[np.nda
     0.22-0.55 mm, median). So each segment's points are fitted alone (ICP with scale, the
     placement's cut-offs) from its current similarity scaled by each of
     ``search_scale_factors`` about its cameras' centroid; the best fit replaces the start when
-    its median wall distance is below ``search_margin`` x that of the unscaled fit. The joint
-    refinement then reconciles neighbours.
+    its median wall distance is below ``search_margin`` x that of the unscaled fit (or of the
+    start, where the unscaled fit's scale ran away). The joint refinement then reconciles
+    neighbours.
 
     Xs : per segment (n_j, 3) points, mm, in the model's frame; T_seg : per segment 4x4
     similarity; seg_cams : per segment (m_j, 3) camera centres. Returns a report:
@@ -365,12 +366,15 @@ def _search_segment_scales(wall: _Wall, Xs: list[np.ndarray], T_seg: list[np.nda
                               conf, int(conf["place_iterations"]), conf["place_distances_mm"])
             if T is not None:
                 fits[f] = (float(np.median(np.abs(wall.signed(apply_similarity(T, X))))), T)
-        if 1.0 not in fits or len(fits) < 2:
+        if not fits:
             continue
+        # the unscaled fit, or the start itself where that fit's scale ran away
+        ref = fits[1.0][0] if 1.0 in fits else float(
+            np.median(np.abs(wall.signed(apply_similarity(T_seg[j], X)))))
         f = min(fits, key=lambda k: fits[k][0])
-        if f != 1.0 and fits[f][0] < conf["search_margin"] * fits[1.0][0]:
+        if f != 1.0 and fits[f][0] < conf["search_margin"] * ref:
             T_seg[j] = fits[f][1]
-            changed.append((j, f, round(fits[1.0][0], 3), round(fits[f][0], 3)))
+            changed.append((j, f, round(ref, 3), round(fits[f][0], 3)))
     return {"n_changed": len(changed), "changed": changed}
 
 

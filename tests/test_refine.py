@@ -160,3 +160,37 @@ def test_an_inconsistent_point_keeps_the_observations_one_correction_explains():
     assert cut == len(moved), (cut, len(moved))
     np.testing.assert_allclose(rec.points3D[pid].xyz, x)
     assert sorted(el.image_id for el in rec.points3D[pid].track.elements) == kept
+
+
+def test_a_shrunk_segment_is_started_at_its_scale():
+    """``_search_segment_scales``: a stretch of the bumpy tube whose points and cameras the SfM
+    shrank to 1/1.5 about their cameras (as seed 6 phantom B's calyx) starts at x1.5, where its
+    points fit the wall better than the unscaled fit leaves them and its cameras are within
+    0.05 mm of the truth; a right stretch keeps its start (no factor beats its fit by the
+    margin)."""
+    from calyxcheck.io import merge_conf
+    from calyxcheck.refine import DEFAULT_CONF, _search_segment_scales, _Wall
+
+    rng = np.random.default_rng(5)
+    verts, faces = _torus()
+    wall = _Wall(verts, faces)
+    Xs, cams, truth = [], [], []
+    for lo, hi, shrink in ((1.0, 1.3, 1 / 1.5), (2.5, 2.8, 1.0)):
+        th = rng.uniform(lo, hi, 1500)
+        phi = rng.uniform(0, 2 * np.pi, 1500)
+        r = _radius(th)
+        pts = np.stack([(R_MAJOR + r * np.cos(phi)) * np.cos(th),
+                        (R_MAJOR + r * np.cos(phi)) * np.sin(th), r * np.sin(phi)], 1)
+        tc = np.linspace(lo, hi, 20)
+        c = np.stack([R_MAJOR * np.cos(tc), R_MAJOR * np.sin(tc), np.zeros_like(tc)], 1)
+        mid = c.mean(axis=0)
+        Xs.append(mid + shrink * (pts - mid))
+        cams.append(mid + shrink * (c - mid))
+        truth.append(c)
+    T_seg = [np.eye(4), np.eye(4)]
+    report = _search_segment_scales(wall, Xs, T_seg, cams, merge_conf(DEFAULT_CONF, {}, "refine"))
+    assert [(j, f) for j, f, _, _ in report["changed"]] == [(0, 1.5)], report
+    _, _, unscaled, chosen = report["changed"][0]
+    assert chosen < 0.8 * unscaled
+    assert np.abs(apply_similarity(T_seg[0], cams[0]) - truth[0]).max() < 0.05
+    np.testing.assert_array_equal(T_seg[1], np.eye(4))
