@@ -180,6 +180,7 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
     name2id = {img.name: iid for iid, img in rec.images.items() if img.has_pose}
     centre = {iid: np.asarray(rec.images[iid].projection_center(), float) for iid in name2id.values()}
     runs, breaks = [], []            # runs: list of image-id lists; breaks: (img_a, img_b)
+    spikes = []                      # lone keyframes off the path: left out, deregistered
     videos = sorted({r["video_id"] for r in rows})
     for video in videos:
         vr = sorted((r for r in rows if r["video_id"] == video and r["name"] in name2id),
@@ -193,7 +194,21 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
         c = np.array([centre[i] for i in ids])
         step = np.linalg.norm(np.diff(c, axis=0), axis=1)
         med = float(np.median(step))
-        cuts = np.where(step > conf["jump_factor"] * max(med, 1e-12))[0]
+        bound = conf["jump_factor"] * max(med, 1e-12)
+        # A keyframe with a jump on both sides (or at an end of the video, on its one side) is
+        # one camera the mapper put off the path, not a break of the model: cut, it became a
+        # run of its own and the run before it a piece held only by weak break terms (demo seed
+        # 8, both phantoms: ref2's first 68 keyframes then slid 12-34 mm along the lumen). It is
+        # left out of the runs, and deregistered by refine_piecewise.
+        big = np.r_[True, step > bound, True]           # big[k]: jump before keyframe k
+        lone = [k for k in range(len(ids)) if big[k] and big[k + 1]
+                and (k in (0, len(ids) - 1) or np.linalg.norm(c[k + 1] - c[k - 1]) <= bound)]
+        if lone and len(lone) < len(ids) - 2:
+            spikes += [ids[k] for k in lone]
+            ids = [i for k, i in enumerate(ids) if k not in set(lone)]
+            c = np.array([centre[i] for i in ids])
+            step = np.linalg.norm(np.diff(c, axis=0), axis=1)
+        cuts = np.where(step > bound)[0]
         bounds = [0, *(cuts + 1).tolist(), len(ids)]
         for a, b in zip(bounds[:-1], bounds[1:]):
             runs.append(ids[a:b])
@@ -259,7 +274,7 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
             parent[find(a)] = find(b)
     roots = sorted({find(k) for k in range(len(runs))})
     group_of_run = [roots.index(find(k)) for k in range(len(runs))]
-    return {"runs": runs, "breaks": breaks, "segments": segments, "seg_run": seg_run,
+    return {"runs": runs, "breaks": breaks, "spikes": spikes, "segments": segments, "seg_run": seg_run,
             "img_segs": dict(img_segs), "pids": pids, "obs": obs, "centre": centre,
             "group_of_run": group_of_run, "n_groups": len(roots), "run_points": run_pts}
 
@@ -433,7 +448,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
     all_good = np.array([xyz[p] for p in good if p in xyz]).reshape(-1, 3)
     before = _quality(wall, all_good, conf)
     report = {"n_runs": len(st["runs"]), "run_lengths": [len(r) for r in st["runs"]],
-              "n_breaks": len(st["breaks"]), "n_groups": st["n_groups"], "n_segments": nseg,
+              "n_breaks": len(st["breaks"]), "n_spikes": len(st["spikes"]),
+              "n_groups": st["n_groups"], "n_segments": nseg,
               "before": before}
 
     # ---- groups: anchor re-registration and placement
@@ -567,6 +583,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
 
     # ---- apply
     import pycolmap
+    for iid in st["spikes"]:            # one camera off the path (_structure): not correctable
+        rec.deregister_frame(rec.images[iid].frame_id)   # (points left on one image go too)
     for iid, lst in img_segs.items():
         img = rec.images[iid]
         ws = np.array([w for _, w in lst])
@@ -581,6 +599,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
         img.frame.set_cam_from_world(img.camera_id,
                                      pycolmap.Rigid3d(pycolmap.Rotation3d(R_new), t_new))
     for pid, cnt in zip(st["pids"], st["obs"]):
+        if not rec.exists_point3D(pid):
+            continue
         g = seg_group[cnt.most_common(1)[0][0]]      # blend within the majority's group only
         cnt = {j: n for j, n in cnt.items() if seg_group[j] == g}
         tot = sum(cnt.values())
@@ -594,7 +614,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
     # maps it, the one that keeps most observations within the bound, and the others are cut
     # from its track; a point no segment can place on split_min_observations of them goes.
     thr = float(conf["max_error_after_px"])
-    bad = [k for k, pid in enumerate(st["pids"]) if not rec.points3D[pid].error <= thr]
+    bad = [k for k, pid in enumerate(st["pids"])
+           if rec.exists_point3D(pid) and not rec.points3D[pid].error <= thr]
     n_split = n_dropped = n_deleted = 0
     for k in bad:
         pid = st["pids"][k]
@@ -631,9 +652,10 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                           if p in xyz and rec.exists_point3D(p)]).reshape(-1, 3)
     report["after"] = _quality(wall, after_pts, conf)
     report["runtime_s"] = time.perf_counter() - t0
-    logger.info("piecewise refinement: %d runs, %d breaks, %d groups, %d segments, %d iterations; "
-                "fitness %.3f -> %.3f, outside %.3f -> %.3f, %.1f s", report["n_runs"],
-                report["n_breaks"], report["n_groups"], nseg, n_iter, before["fitness"],
+    logger.info("piecewise refinement: %d runs, %d breaks, %d lone keyframes left out, %d groups, "
+                "%d segments, %d iterations; fitness %.3f -> %.3f, outside %.3f -> %.3f, %.1f s",
+                report["n_runs"], report["n_breaks"], report["n_spikes"], report["n_groups"], nseg,
+                n_iter, before["fitness"],
                 report["after"]["fitness"], before["outside_fraction"],
                 report["after"]["outside_fraction"], report["runtime_s"])
     return rec, report

@@ -194,3 +194,26 @@ def test_a_shrunk_segment_is_started_at_its_scale():
     assert chosen < 0.8 * unscaled
     assert np.abs(apply_similarity(T_seg[0], cams[0]) - truth[0]).max() < 0.05
     np.testing.assert_array_equal(T_seg[1], np.eye(4))
+
+
+def test_a_lone_camera_off_the_path_is_left_out_not_cut():
+    """One camera the mapper put 40 mm (34 median steps) off the path (as in demo seed 8's
+    ref2: a keyframe on its own between two jumps) is not two breaks: the run stays whole,
+    the camera is deregistered and the drift is removed as without it. (Cut there, it made
+    ref2's first 68 keyframes a piece held by weak break terms, which slid 12-34 mm.)"""
+    rec, rows, gt = _drifted_model(np.random.default_rng(0))
+    verts, faces = _torus()
+    lone = 61
+    img = rec.images[lone]
+    R = np.asarray(img.cam_from_world().rotation.matrix())
+    c = np.asarray(img.projection_center()) + np.array([0.0, 0.0, 40.0])
+    img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+    rec, report = refine_piecewise(rec, verts, faces, rows,
+                                   {"reregister_anchor": False, "segment_keyframes": 20,
+                                    "segment_overlap": 6})
+    assert report["n_spikes"] == 1 and report["n_breaks"] == 0 and report["n_runs"] == 1, report
+    assert not rec.images[lone].has_pose
+    name = {r["name"]: r["frame"] for r in rows}
+    after = np.array([np.linalg.norm(im.projection_center() - gt[name[im.name]])
+                      for im in rec.images.values() if im.has_pose])
+    assert len(after) == len(rows) - 1 and after.mean() < 0.4, after.mean()
