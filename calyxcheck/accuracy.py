@@ -216,17 +216,21 @@ def em_pose_error(sfm_centres_ct: np.ndarray, em_positions_tracker: np.ndarray,
     return out
 
 
-def pose_error(est_centres: np.ndarray, gt_centres: np.ndarray) -> dict:
+def pose_error(est_centres: np.ndarray, gt_centres: np.ndarray, far_mm: float = 3.0) -> dict:
     """Camera-centre error statistics against ground truth in the same frame.
 
     Parameters
     ----------
     est_centres, gt_centres : (n, 3) float, mm
+    far_mm : float
+        ``far_fraction`` counts the centres more than this far off (a misplaced stretch hides
+        in a small mean: demo seed 8 phantom A's ref2, 57 of 657 keyframes 3-34 mm off, mean
+        1.3 mm).
 
     Returns
     -------
     dict
-        ``mean_mm``, ``median_mm``, ``p90_mm``, ``max_mm``, ``n``.
+        ``mean_mm``, ``median_mm``, ``p90_mm``, ``max_mm``, ``far_fraction``, ``n``.
     """
     est = _points(est_centres, "est_centres")
     gt = _points(gt_centres, "gt_centres")
@@ -238,5 +242,6 @@ def pose_error(est_centres: np.ndarray, gt_centres: np.ndarray) -> dict:
         "median_mm": float(np.median(err)),
         "p90_mm": float(np.percentile(err, 90.0)),
         "max_mm": float(err.max()),
+        "far_fraction": float(np.mean(err > far_mm)),
         "n": int(len(err)),
     }

@@ -19,7 +19,7 @@ Output ``evaluation/{video}.json``::
 
     {"video_id": ..., "n_frames": ..., "localized_fraction": ...,
      "em": {"mean_mm", "std_mm", "median_mm", "n_fiducials", "n_targets", ...} | null,
-     "ground_truth": {"mean_mm", "median_mm", "p90_mm", "max_mm", "n_frames", "n_gross",
+     "ground_truth": {"mean_mm", "median_mm", "p90_mm", "max_mm", "far_fraction", "n_frames", "n_gross",
                       "localized_fraction_sharp", "interpolated": {...}} | null,
      "classification": {"n_calyces", "n_correct", "accuracy", "calyces": [...]} | null}
 """

@@ -347,6 +347,8 @@ def accuracy_main(model_ct: str, mesh_ply: str, reconstruction_json: str, keyfra
             out["gt_pose_error_mean_mm"] = e["mean_mm"]
             out["gt_pose_error_median_mm"] = e["median_mm"]
             out["gt_pose_error_p90_mm"] = e["p90_mm"]
+            out["gt_pose_error_max_mm"] = e["max_mm"]
+            out["gt_pose_error_far_fraction"] = e["far_fraction"]   # share > 3 mm off
     atomic_write_json(out_json, out)
     log.info("accuracy: %s", {k: (round(v, 3) if isinstance(v, float) else v) for k, v in out.items()
                               if not isinstance(v, dict)})

@@ -4,7 +4,8 @@ For each seed, a synthetic cohort is generated and the workflow's stage 1 runs o
 (frames, calibration, mesh, reference SfM, automatic CT registration, accuracy:
 ``snakemake reference``). The registration counts as a success when the registered
 reference cameras are within ``--max-error-mm`` of their ground truth (mean, CT frame, no
-fitting). Prints one line per phantom and the counts (right; refused, which a lab sees; accepted
+fitting) and at most ``--max-far-fraction`` of them more than 3 mm off (a misplaced stretch of
+one video hides in a small mean). Prints one line per phantom and the counts (right; refused, which a lab sees; accepted
 although wrong, which it does not; seeds with every phantom right, the issue's measure); with
 ``--json`` also writes the rows.
 
@@ -71,31 +72,38 @@ def main() -> int:
     ap.add_argument("--preset", default="demo", choices=["tiny", "demo", "paper"])
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--max-error-mm", type=float, default=2.0)
+    ap.add_argument("--max-far-fraction", type=float, default=0.02,
+                    help="and at most this share of the cameras more than 3 mm off (the EM "
+                         "check's bound)")
     ap.add_argument("--json", type=Path, help="write every row here too")
     args = ap.parse_args()
 
     rows = []
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
-          f"{'gt mean':>8} {'EM mean':>8} {'wall s':>7}  result")
+          f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'wall s':>7}  result")
     for seed in _seeds(args.seeds):
         for r in run_seed(args.out, seed, args.preset, args.cores):
             rows.append(r)
             if "error" in r:
-                print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} {'':>8} "
+                print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} {'':>8} {'':>8} "
                       f"{r['wall_s']:>7.0f}  FAILED: {r['error']}", flush=True)
                 continue
-            ok = r.get("gt_pose_error_mean_mm", float("inf")) <= args.max_error_mm
+            # right: the mean within the bound, and no misplaced stretch hiding in it
+            ok = (r.get("gt_pose_error_mean_mm", float("inf")) <= args.max_error_mm
+                  and r.get("gt_pose_error_far_fraction", float("inf")) <= args.max_far_fraction)
             r["success"] = ok
             print(f"{seed:>4} {r['phantom']:<12} {r['registered_fraction']:>8.3f} "
                   f"{r['chamfer_mean_mm']:>8.3f} {r['hausdorff99_mm']:>7.2f} "
                   f"{r.get('gt_pose_error_mean_mm', float('nan')):>8.3f} "
+                  f"{r.get('gt_pose_error_far_fraction', float('nan')):>8.3f} "
                   f"{r.get('em_pose_error_mean_mm', float('nan')):>8.3f} {r['wall_s']:>7.0f}  "
                   f"{'ok' if ok else 'FAILED'}"
                   + (f" (mapped again, seed {r['remapped']['seed']})" if r.get("remapped") else ""),
                   flush=True)
     n_ok = sum(bool(r.get("success")) for r in rows)
     n_failed = sum("error" in r for r in rows)
-    print(f"automatic registration within {args.max_error_mm} mm: {n_ok} of {len(rows)} "
+    print(f"automatic registration right (mean <= {args.max_error_mm} mm, <= "
+          f"{100 * args.max_far_fraction:g} % > 3 mm): {n_ok} of {len(rows)} "
           f"reference models; {n_failed} refused (a job failed: the trust checks or an "
           f"earlier step), {len(rows) - n_ok - n_failed} accepted although wrong (silent)")
     by_seed: dict[int, bool] = {}

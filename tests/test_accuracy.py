@@ -145,6 +145,6 @@ def test_pose_error_statistics():
     offsets = np.arange(10.0)[:, None] * np.array([0.6, 0.0, 0.8])   # |offset| = 0 .. 9 mm
     r = pose_error(gt + offsets, gt)
     assert r == pytest.approx({"mean_mm": 4.5, "median_mm": 4.5, "p90_mm": 8.1, "max_mm": 9.0,
-                               "n": 10})
+                               "far_fraction": 0.6, "n": 10})          # 4 .. 9 mm are > 3 mm
     with pytest.raises(ValueError, match="pair up"):
         pose_error(gt[:5], gt)
