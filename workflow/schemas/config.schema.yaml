@@ -476,8 +476,7 @@ properties:
       remap_attempts:
         description: >-
           When the images or an EM track contradict the registered model (the two checks
-          above), or no similarity fits the model to the mesh at all (a mapping that drifted
-          too far), map the reference database again with the next mapper seeds, up to this many
+          above), map the reference database again with the next mapper seeds, up to this many
           times, and register the first new model that passes (registration.json "remap").
           Not with a manual transform (it refers to the first model). Each attempt costs one
           mapping (~6-9 min for a demo phantom on 2 cores), only where a check failed.
