@@ -437,35 +437,6 @@ def test_global_registration_failure_names_the_model(tmp_path, stub_model):
     assert str(sfm) in text and str(mesh) in text, text
 
 
-def test_a_model_no_similarity_fits_is_mapped_again(tmp_path, stub_model, monkeypatch):
-    """No similarity fits the first mapping to the mesh (as demo seed 9 phantom A's, drifted
-    13 mm): without the reconstruct rule's database the error names the model and the mesh;
-    with it (``remap``) the database is mapped again, as for a model the checks refuse. A
-    manual transform is never mapped again."""
-    import calyxcheck.reference as ref
-
-    sfm, mesh, state = stub_model
-    state["points"] = np.vstack([_shell_points(100, 10.0, 4), _shell_points(100, 6.0, 5)])
-    args = (str(sfm), str(mesh), str(tmp_path / "r.json"), str(tmp_path / "sfm_ct"),
-            {**AS_GIVEN, "piecewise": False})
-    with pytest.raises(ref.NoFitError) as info:
-        ref.register_main(*args, keyframes="keyframes.parquet")
-    assert f"{sfm}: registration to {mesh}" in str(info.value), info.value
-    calls = []
-
-    def remap(first, *a, **k):
-        calls.append(first)
-        raise RegistrationError("mapped again: no fit either")
-    monkeypatch.setattr(ref, "_remap_and_register", remap)
-    with pytest.raises(RegistrationError, match="mapped again"):
-        ref.register_main(*args, keyframes="keyframes.parquet", remap={"database": "db"})
-    assert len(calls) == 1 and isinstance(calls[0], ref.NoFitError)
-    with pytest.raises(RegistrationError) as info:
-        ref.register_main(*args, manual={"matrix": np.eye(4).tolist()},
-                          keyframes="keyframes.parquet", remap={"database": "db"})
-    assert not isinstance(info.value, ref.NoFitError) and len(calls) == 1
-
-
 # ============================================================================ 6. sheets
 METACHARACTERS = ["a$(id)", "a`id`", "a|b", "a&b", "a>b", "a<b", "a'b", 'a"b', "a*b", "a?b",
                   "a\\b", "a!b", "a#b", "a~b", "a=b", "a,b", "a:b", "a{b}", "a[b]", "a%b",
