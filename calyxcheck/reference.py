@@ -49,13 +49,6 @@ class TrustError(RegistrationError):
     wall; another mapping of the same database may not have the fault."""
 
 
-class NoFitError(RegistrationError):
-    """A model that no similarity fits to the CT mesh. The mesh may be the wrong one, or the
-    mapping drifted too far (demo seed 9 phantom A: 1319/1325 keyframes, 13 mm mean camera
-    error after a similarity to the truth, scale 0.5-3x along the videos); another mapping of
-    the same database may drift less."""
-
-
 def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, conf: dict,
                   manual: dict | None = None, keyframes: str | None = None,
                   em_tracks: dict[str, str] | None = None, remap: dict | None = None) -> dict:
@@ -84,9 +77,7 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
       fit on 10 % of the frames), mean <= ``max_em_error_mm`` and at most
       ``max_em_outlier_fraction`` of them more than 3 mm off.
 
-    When one of those two fails, or no similarity fits the model to the mesh at all (a
-    mapping that drifted too far, :class:`NoFitError`; with a wrong mesh the new mappings fail
-    the same way and only cost time), and ``remap`` is given (``database``, ``image_root``,
+    When one of those two fails and ``remap`` is given (``database``, ``image_root``,
     ``summary``: the reconstruct rule's database, frames folder and reconstruction.json;
     ``num_threads``), the database is mapped again with the next mapper seed, up to
     ``conf['remap_attempts']`` times, and the first new model that passes is the one
@@ -103,7 +94,7 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     rec = pycolmap.Reconstruction(sfm_dir)
     try:
         rec, result = _register_model(rec, sfm_dir, mesh_ply, conf, manual, keyframes, em_tracks)
-    except (TrustError, NoFitError) as first:
+    except TrustError as first:
         if not remap or manual or attempts <= 0:
             raise
         rec, result = _remap_and_register(first, sfm_dir, mesh_ply, conf, keyframes, em_tracks,
@@ -119,7 +110,7 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     return result
 
 
-def _remap_and_register(first: RegistrationError, sfm_dir: str, mesh_ply: str, conf: dict,
+def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: dict,
                         keyframes: str | None, em_tracks: dict[str, str] | None, remap: dict,
                         attempts: int):
     """``attempts`` new mappings of the reference database (mapper seeds after the first
@@ -195,9 +186,7 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     try:
         result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
     except RegistrationError as e:
-        if initial is not None or landmarks is not None:
-            raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
-        raise NoFitError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
+        raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
     T = np.asarray(result["ct_from_sfm"], float)
     scale, R, t = similarity_parts(T)
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))
