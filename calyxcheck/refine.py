@@ -205,7 +205,8 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
                 and (k in (0, len(ids) - 1) or np.linalg.norm(c[k + 1] - c[k - 1]) <= bound)]
         if lone and len(lone) < len(ids) - 2:
             spikes += [ids[k] for k in lone]
-            ids = [i for k, i in enumerate(ids) if k not in set(lone)]
+            drop = set(lone)
+            ids = [i for k, i in enumerate(ids) if k not in drop]
             c = np.array([centre[i] for i in ids])
             step = np.linalg.norm(np.diff(c, axis=0), axis=1)
         cuts = np.where(step > bound)[0]
