@@ -8,6 +8,8 @@ already mapped into CT by a global similarity, piece by piece against the CT wal
 
 1. **runs**: each video's registered keyframes, in frame order, cut where the camera centre
    steps more than ``jump_factor`` × the video's median step (a mapping break, not motion);
+   a lone keyframe with such a step on both sides is one camera off the path, not two
+   breaks: it is left out and deregistered;
 2. **groups**: runs that share many 3D points (co-visibility) move together; the largest group
    (the *anchor*) is re-registered to the mesh on its own points by
    :func:`calyxcheck.registration.register_to_mesh` (its global search, thresholds loosened:
@@ -18,8 +20,9 @@ already mapped into CT by a global similarity, piece by piece against the CT wal
    the break points × a few scales, each refined by the anchored ICP below, scored by the
    median wall distance, the fraction of points outside the lumen and the anchor residual;
 4. **segments**: each run is split into overlapping windows of ``segment_keyframes``; each
-   gets a similarity ``S_j`` (initialised from its group's), and all are refined jointly
-   (Jacobi iterations) by weighted Umeyama on: closest wall points of the 3D points mainly seen
+   gets a similarity ``S_j`` (initialised from its group's, or from that scaled where the
+   segment's points alone fit the wall markedly better at another scale), and all are refined
+   jointly (Jacobi iterations) by weighted Umeyama on: closest wall points of the 3D points mainly seen
    by the segment (Cauchy weights, cut-off), the camera centres shared with overlapping segments
    (must map where the neighbour maps them), the centres across breaks (weaker), and a weak
    prior to the current transform;

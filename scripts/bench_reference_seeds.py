@@ -5,9 +5,9 @@ For each seed, a synthetic cohort is generated and the workflow's stage 1 runs o
 ``snakemake reference``). The registration counts as a success when the registered
 reference cameras are within ``--max-error-mm`` of their ground truth (mean, CT frame, no
 fitting) and at most ``--max-far-fraction`` of them more than 3 mm off (a misplaced stretch of
-one video hides in a small mean). Prints one line per phantom and the counts (right; refused, which a lab sees; accepted
-although wrong, which it does not; seeds with every phantom right, the issue's measure); with
-``--json`` also writes the rows.
+one video hides in a small mean). Prints one line per phantom and the counts (right; refused,
+which a lab sees; accepted although wrong, which it does not; seeds with every phantom right,
+the issue's measure); with ``--json`` also writes the rows.
 
     .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo]
 
