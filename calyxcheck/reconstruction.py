@@ -79,6 +79,14 @@ DEFAULT_CONF = {
     "ba_local_function_tolerance": 0.0,
     "ba_global_max_iterations": 30,  # per global bundle adjustment (COLMAP: the solver default)
     "min_registered_fraction": 0.5,  # fail below this share of keyframes in the largest model
+    # An incomplete model: the mapper's 2-thread bundle adjustment does not repeat exactly.
+    # One mapping of the tiny cohort in CI (the suite ran 2x slower there than the stop before)
+    # left 120 of 958 keyframes out of the largest model; 4 mappings here (seeds 0-2, one on a
+    # loaded machine) held 956. Below this share the database is mapped again with the next
+    # mapper seeds, up to `incomplete_remap_attempts` times, and the model holding the most
+    # keyframes is kept (demo models hold 0.99-1.0).
+    "incomplete_below_fraction": 0.95,
+    "incomplete_remap_attempts": 1,
     # Scale collapse: the mapper can shrink a weakly attached part of the model to a point (demo
     # seed 1, phantom A: 587 of 1427 keyframes, their points at ~1/5000 of the usual depth, a
     # consistent miniature that no CT similarity can place). A registered image whose median
@@ -324,7 +332,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     tmp = out_dir / "sfm_models"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    best, n_models, collapse = map_database(db_path, frames_root, tmp, conf)
+    best, n_models, collapse, mapping = _map_complete(db_path, frames_root, tmp, conf, len(keyframes))
     if best is None:
         raise ReconstructionError(f"{out_dir}: COLMAP reconstructed no model from "
                                   f"{len(keyframes)} keyframes of {', '.join(dict.fromkeys(videos))} "
@@ -361,6 +369,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "n_points": int(best.num_points3D()),
         "reprojection_px": float(best.compute_mean_reprojection_error()),
         "collapse": collapse,
+        "mapping": mapping,
         "per_video_registered": {v: float(np.mean([n in registered for n, vv in zip(names, videos) if vv == v]))
                                  for v in dict.fromkeys(videos)},
         "retrieval": "vlad" if describe is None else "netvlad",
@@ -494,6 +503,36 @@ def map_database(db_path: Path, image_root: Path, work: Path, conf: dict):
     best = max(models.values(), key=lambda r: r.num_reg_images())
     best, collapse = recover_collapse(best, db_path, image_root, work, conf)
     return best, len(models), collapse
+
+
+def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_keyframes: int):
+    """:func:`map_database` with the configured seed, and again with the next seeds while the
+    largest model holds fewer than ``incomplete_below_fraction`` of the ``n_keyframes``
+    (at most ``incomplete_remap_attempts`` more mappings) -> ``(model or None, number of
+    models, collapse summary, mapping summary)``, for the model holding the most keyframes.
+
+    The mapping summary: ``seeds`` tried, ``n_registered`` per seed, the ``seed`` kept.
+    (``register``'s new mappings start after the last seed tried.)"""
+    seed0 = int(conf["seed"])
+    tried, n_reg, best = [], [], (None, 0, None)
+    for k in range(int(conf["incomplete_remap_attempts"]) + 1):
+        seed = seed0 + k
+        if k:
+            log.warning("the largest model holds %d of %d keyframes (< %.0f %%, "
+                        "reconstruct.incomplete_below_fraction): mapping the database again "
+                        "with mapper seed %d", max(n_reg), n_keyframes,
+                        100 * conf["incomplete_below_fraction"], seed)
+        sub = work / f"seed_{seed}"
+        sub.mkdir(parents=True, exist_ok=True)
+        rec, n_models, collapse = map_database(db_path, image_root, sub, dict(conf, seed=seed))
+        tried.append(seed)
+        n_reg.append(0 if rec is None else int(rec.num_reg_images()))
+        if rec is not None and (best[0] is None or n_reg[-1] > best[0].num_reg_images()):
+            best = (rec, n_models, collapse)
+        if max(n_reg) >= conf["incomplete_below_fraction"] * n_keyframes:
+            break
+    kept = tried[n_reg.index(max(n_reg))] if best[0] is not None else None
+    return (*best, {"seeds": tried, "n_registered": n_reg, "seed": kept})
 
 
 def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dict):

@@ -113,17 +113,20 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
 def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: dict,
                         keyframes: str | None, em_tracks: dict[str, str] | None, remap: dict,
                         attempts: int):
-    """``attempts`` new mappings of the reference database (mapper seeds after the first
-    one's) until one registers and passes the checks -> (model in CT, result)."""
+    """``attempts`` new mappings of the reference database (mapper seeds after those
+    reconstruct tried) until one registers and passes the checks -> (model in CT, result)."""
     import tempfile
 
     from .reconstruction import map_database
 
-    rconf = json.loads(Path(remap["summary"]).read_text())["conf"]
+    summary = json.loads(Path(remap["summary"]).read_text())
+    rconf = summary["conf"]
+    # after the seeds reconstruct tried (it maps again when a model is incomplete)
+    last = max(summary.get("mapping", {}).get("seeds") or [int(rconf.get("seed", 0))])
     db = Path(remap["database"])
     errors = [str(first)]
     for k in range(1, attempts + 1):
-        seed = int(rconf.get("seed", 0)) + k
+        seed = last + k
         log.warning("%s\n-> mapping the reference database again with mapper seed %d (attempt %d "
                     "of %d, register.remap_attempts)", errors[-1], seed, k, attempts)
         mconf = {**rconf, "seed": seed, "num_threads": int(remap.get("num_threads", 1))}

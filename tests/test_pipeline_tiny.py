@@ -49,7 +49,13 @@ def _json(path: Path) -> dict:
 
 def test_reference_model_is_accurate(run):
     acc = _json(run / "reference" / "phantom-A" / "accuracy.json")
-    assert acc["registered_fraction"] >= 0.9, acc
+    rec = _json(run / "reference" / "phantom-A" / "reconstruction.json")
+    reg = _json(run / "reference" / "phantom-A" / "registration.json")
+    # where keyframes went missing: the mapper's models, or the registration's corrections
+    why = {k: rec.get(k) for k in ("n_registered", "n_models", "mapping", "collapse", "per_video_registered")}
+    why["piecewise"] = {k: reg.get("piecewise", {}).get(k) for k in ("n_runs", "n_breaks", "n_spikes", "n_groups")}
+    why["remap"] = reg.get("remap")
+    assert acc["registered_fraction"] >= 0.9, (acc, why)
     assert acc["reprojection_px"] <= 1.0, acc
     assert acc["chamfer_mean_mm"] <= 0.5, acc
     assert acc["hausdorff99_mm"] <= 3.0, acc

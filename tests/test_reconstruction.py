@@ -3,6 +3,7 @@ frames of a synthetic phantom with known poses."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 
@@ -281,11 +282,17 @@ def test_the_global_mapper_holds_the_calibrated_intrinsics(world, tiny_ref, tmp_
 
 
 def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
+    """Two unrelated stretches of video: at most one of them can be in the largest model. That
+    incomplete model is mapped again once with the next mapper seed (which cannot help here),
+    reconstruction.json says so, and the job fails naming what registered."""
     _, scene, tr = world
-    # two unrelated stretches of video: at most one of them can be in the largest model
     frames = list(range(300, 340, 2)) + list(range(1000, 1040, 2))
     fs = _write_video_frames(tmp_path, scene, tr, frames)
     with pytest.raises(ReconstructionError, match="registered"):
         reconstruct([fs], CAM, tmp_path / "frames", tmp_path / "ref",
                     {"retrieval_k": 0, "min_flow_px": 0.0, "min_registered_fraction": 0.8,
                      "num_threads": 2})
+    summary = json.loads((tmp_path / "ref" / "reconstruction.json").read_text())
+    mapping = summary["mapping"]
+    assert mapping["seeds"] == [0, 1] and mapping["seed"] in (0, 1), mapping
+    assert summary["n_registered"] == max(mapping["n_registered"]) <= 0.6 * summary["n_keyframes"], summary

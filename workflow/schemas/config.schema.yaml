@@ -386,6 +386,25 @@ properties:
         minimum: 0
         maximum: 1
         default: 0.5
+      incomplete_below_fraction:
+        description: >-
+          When the largest model holds fewer keyframes than this share, the database is
+          mapped again with the next mapper seeds (incomplete_remap_attempts) and the model
+          holding the most keyframes is kept (reconstruction.json "mapping"). The 2-thread
+          mapper does not repeat exactly: one mapping of the tiny cohort in CI left 120 of
+          958 keyframes out, where 4 mappings here (seeds 0-2, one on a loaded machine) held
+          956. Demo models hold 0.99-1.0.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.95
+      incomplete_remap_attempts:
+        description: >-
+          New mappings of an incomplete model (incomplete_below_fraction); each costs one
+          mapping (~3-5 min for a demo phantom on 2 cores). 0 keeps the first model.
+        type: integer
+        minimum: 0
+        default: 1
       collapse_depth_ratio:
         description: >-
           Scale collapse check after mapping -- a registered keyframe whose median point depth
