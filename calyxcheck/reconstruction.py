@@ -513,10 +513,9 @@ def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_key
 
     The mapping summary: ``seeds`` tried, ``n_registered`` per seed, the ``seed`` kept.
     (``register``'s new mappings start after the last seed tried.)"""
-    seed0 = int(conf["seed"])
-    tried, n_reg, best = [], [], (None, 0, None)
+    tried, n_reg, best, kept = [], [], (None, 0, None), None
     for k in range(int(conf["incomplete_remap_attempts"]) + 1):
-        seed = seed0 + k
+        seed = int(conf["seed"]) + k
         if k:
             log.warning("the largest model holds %d of %d keyframes (< %.0f %%, "
                         "reconstruct.incomplete_below_fraction): mapping the database again "
@@ -527,11 +526,10 @@ def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_key
         rec, n_models, collapse = map_database(db_path, image_root, sub, dict(conf, seed=seed))
         tried.append(seed)
         n_reg.append(0 if rec is None else int(rec.num_reg_images()))
-        if rec is not None and (best[0] is None or n_reg[-1] > best[0].num_reg_images()):
-            best = (rec, n_models, collapse)
+        if rec is not None and (kept is None or n_reg[-1] > max(n_reg[:-1])):
+            best, kept = (rec, n_models, collapse), seed
         if max(n_reg) >= conf["incomplete_below_fraction"] * n_keyframes:
             break
-    kept = tried[n_reg.index(max(n_reg))] if best[0] is not None else None
     return (*best, {"seeds": tried, "n_registered": n_reg, "seed": kept})
 
 
