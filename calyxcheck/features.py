@@ -263,6 +263,7 @@ def make_matcher(conf: dict | None):
                 raise ValueError("LightGlue needs the image size of both feature sets")
             return lg(f1, f2, f1.image_size, f2.image_size)
 
+        lightglue.device = lg.device   # match_pairs runs it in threads on the CPU
         return lightglue
     return NNRatioMatcher(conf["ratio"], conf["mutual"])
 

@@ -16,6 +16,7 @@ Order-invariant SfM over the frames of all reference videos of one phantom, as i
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -406,13 +407,17 @@ def match_pairs(features: list[Features], pairs: list[tuple[int, int]], matcher,
     (inliers (k,) bool, E, R, t))`` as :func:`~calyxcheck.features.verify_pair` returns them
     (no verification below ``conf['min_matches']`` matches: inliers all False).
 
-    features : per image; pairs : (i, j) indices into it. With ``workers`` >= 2 and the
-    nn-ratio matcher, chunks of ``chunk`` pairs run in that many threads (NumPy's product and
-    OpenCV's RANSAC release the GIL; OpenCV is held to one thread meanwhile, and BLAS always,
+    features : per image; pairs : (i, j) indices into it. With ``workers`` >= 2, chunks of
+    ``chunk`` pairs run in that many threads (NumPy's product, torch's operators and OpenCV's
+    RANSAC release the GIL; OpenCV is held to one thread meanwhile, and BLAS always,
     :mod:`calyxcheck.threads`), at most ``2 * workers`` chunks ahead; the results are the same
-    as with one worker. LightGlue runs in the calling thread (torch has its own threads).
+    as with one worker. That holds for the nn-ratio matcher and for LightGlue on the CPU, whose
+    threads each run one pair at a time on one torch thread (the forward pass keeps no state;
+    2 threads: ~1.9x the pairs per second of one). LightGlue on a GPU runs in the calling
+    thread.
     """
-    if not isinstance(matcher, NNRatioMatcher):
+    learned_cpu = str(getattr(matcher, "device", "")) == "cpu"
+    if not (isinstance(matcher, NNRatioMatcher) or learned_cpu):
         workers = 1
     # undistorted normalized keypoints once per image, not twice per pair (~1.5 ms per call);
     # all of them before the threads start, which then only read them
@@ -430,10 +435,21 @@ def match_pairs(features: list[Features], pairs: list[tuple[int, int]], matcher,
                               normalized=(normalized[i], normalized[j]))
 
     blocks = (pairs[k:k + chunk] for k in range(0, len(pairs), chunk))
-    with own_threads_only(opencv=workers >= 2):
+    with own_threads_only(opencv=workers >= 2), _torch_threads(1 if learned_cpu and workers >= 2 else 0):
         for _, results in ordered_map(lambda block: [one(i, j) for i, j in block], blocks, workers,
                                       depth=2 * workers, name="match"):
             yield from results
+
+
+def _torch_threads(n: int):
+    """torch's CPU thread count ``n`` within (0: untouched, and torch not imported): set once
+    here, so that the matcher's own per-call setting in each worker thread finds it and leaves
+    it alone, instead of two threads restoring each other's."""
+    if n <= 0:
+        return contextlib.nullcontext()
+    from .learned import torch_threads
+
+    return torch_threads(n)
 
 
 def _netvlad(conf: dict, features_conf: dict):

@@ -28,7 +28,7 @@ from calyxcheck.localization import (
     _open_database_readonly,
     localize_video,
 )
-from calyxcheck.reconstruction import reconstruct
+from calyxcheck.reconstruction import match_pairs, reconstruct
 from calyxcheck.registration import apply_similarity, umeyama
 from calyxcheck.sheets import feature_backend
 
@@ -101,6 +101,41 @@ def test_missing_weights_stop_the_workflow_with_the_install_command(tmp_path, mo
 
 
 # ---------------------------------------------------------------------- end to end
+def test_lightglue_in_the_jobs_threads_matches_as_in_one(world):  # noqa: F811
+    """On the CPU the reference's LightGlue pairs run in the job's threads (match_pairs with 2
+    workers, one torch thread each): the same matches and the same verified inliers as in one
+    thread, and torch's thread count is left as it was."""
+    import threading
+
+    import torch
+    from test_reconstruction import _render
+
+    _, scene, tr = world
+    conf = make_conf({"type": "aliked", "matcher": "lightglue", "device": "cpu"})
+    extract, matcher = make_extractor(conf), make_matcher(conf)
+    mask = cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
+    feats = [extract(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask)
+             for i in range(300, 316, 2)]
+    pairs = [(i, j) for i in range(len(feats)) for j in range(i + 1, min(i + 3, len(feats)))]
+    verify = {"min_matches": 15, "ransac_px": 2.0}
+    before = torch.get_num_threads()
+    one = list(match_pairs(feats, pairs, matcher, CAM, verify, workers=1))
+    threads = set()
+
+    def spy(f1, f2):
+        threads.add(threading.current_thread().name)
+        return matcher(f1, f2)
+
+    spy.device = matcher.device
+    two = list(match_pairs(feats, pairs, spy, CAM, verify, workers=2, chunk=2))
+    assert len(threads) == 2 and all(t.startswith("match") for t in threads), threads
+    assert torch.get_num_threads() == before
+    assert sum(len(m) for m, _ in one) >= 20 * len(pairs)
+    for (m1, v1), (m2, v2) in zip(one, two, strict=True):
+        np.testing.assert_array_equal(m1, m2)
+        np.testing.assert_array_equal(v1[0], v2[0])
+
+
 def test_aliked_lightglue_reference_localizes_held_out_frames(world, tmp_path):  # noqa: F811
     """A short reference stretch built with ALIKED + LightGlue registers every keyframe within
     0.3 mm (mean, after a similarity to the truth), stores float descriptors, and frames between
