@@ -8,16 +8,18 @@ prints per configuration:
 - per phantom, the reference: keyframes, registered fraction, chamfer, the registered
   cameras' error against the synthetic truth, the EM error, and stage-1 seconds by step
   (``reconstruction.json`` ``timings_s``; ``register`` from the job's log is not included);
-- per query video and pooled over them: the localized fraction of all frames, of the sharp
-  ones and of the blurred ones (sharpness below ``localize.min_sharpness_rel`` x the video's
-  median, the workflow's own measure, from ``frames.parquet``), the camera-centre error of the
-  localized frames against the truth (mean / median / p90), the calyx classification accuracy
-  against the annotations, and ``localize`` seconds per frame (the rule's benchmark file).
+- per query video and pooled over them: the localized fraction (a pose of its own, not
+  interpolated) of all frames, of the sharp ones and of the blurred ones, the camera-centre
+  error of the localized frames against the truth (mean / median / p90), the calyx
+  classification accuracy against the annotations, and ``localize`` seconds per frame (the
+  rule's benchmark file). Blurred: with synthetic ground truth, the frames the renderer
+  smeared over ``--blur-px`` pixels or more (its ``n_subframes``; the demo's typical blur is
+  4-5 px at 256 px, its erratic stretches 8-16); without, the frames below the workflow's
+  sharpness cut (``localize.min_sharpness_rel`` x the video's median).
 
 With ``--try-blurred`` the query frames below the sharpness cut are localized too
-(``localize.min_sharpness_rel: 0``) in every configuration, so the blurred column says
-whether a backend can place them; by default they are skipped, as in the workflow, and only
-interpolated.
+(``localize.min_sharpness_rel: 0``) in every configuration; by default they are skipped, as
+in the workflow, and only interpolated.
 
     .venv/bin/python scripts/compare_features.py --data data/demo --out /tmp/cmp \\
         --phantoms phantom-A --cores 2 --try-blurred [--json /tmp/cmp/compare.json]
@@ -150,18 +152,30 @@ def reference_rows(results: Path) -> list[dict]:
     return rows
 
 
-def query_rows(results: Path, cut_rel: float) -> list[dict]:
+def query_rows(results: Path, cut_rel: float, gt_dir: Path | None, blur_px: float) -> list[dict]:
+    """One row per evaluated query video. Blurred frames: with synthetic ground truth, those the
+    renderer blurred over ``blur_px`` or more pixels (``n_subframes``); without it, those below
+    ``cut_rel`` x the video's median sharpness."""
     rows = []
     for ev_path in sorted((results / "evaluation").glob("*.json")):
         video = ev_path.stem
+        if not (results / "poses" / f"{video}.parquet").is_file():
+            continue                      # summary.json: the pooled evaluation, not a video
         ev = json.loads(ev_path.read_text())
         poses = pq.read_table(results / "poses" / f"{video}.parquet").to_pandas()
         frames = pq.read_table(results / "frames" / video / "frames.parquet").to_pandas()
-        sharp_by_frame = dict(zip(frames["frame"], frames["sharpness"]))
-        s = np.array([sharp_by_frame[f] for f in poses["frame"]], float)
-        blurred = s < cut_rel * float(np.median(frames["sharpness"]))
+        gt_path = gt_dir / "poses" / f"{video}.parquet" if gt_dir else None
+        if gt_path is not None and gt_path.is_file():
+            # the renderer's motion blur: ~1 sub-frame per pixel of image motion in the exposure
+            gt = pq.read_table(gt_path, columns=["frame", "n_subframes"]).to_pandas()
+            blur = dict(zip(gt["frame"], gt["n_subframes"]))
+            blurred = np.array([blur[f] >= blur_px for f in poses["frame"]], bool)
+        else:
+            sharp_by_frame = dict(zip(frames["frame"], frames["sharpness"]))
+            s = np.array([sharp_by_frame[f] for f in poses["frame"]], float)
+            blurred = s < cut_rel * float(np.median(frames["sharpness"]))
         real = poses["localized"].to_numpy(bool) & ~poses["interpolated"].to_numpy(bool)
-        gt = ev.get("ground_truth") or {}
+        gt_ev = ev.get("ground_truth") or {}
         cls = ev.get("classification") or {}
         loc_s = _bench_s(results / "benchmarks" / "localize" / f"{video}.tsv")
         rows.append({
@@ -170,8 +184,8 @@ def query_rows(results: Path, cut_rel: float) -> list[dict]:
             "localized_sharp": float(real[~blurred].mean()) if (~blurred).any() else None,
             "localized_blurred": float(real[blurred].mean()) if blurred.any() else None,
             "n_localized": int(real.sum()),
-            "gt_mean_mm": gt.get("mean_mm"), "gt_median_mm": gt.get("median_mm"),
-            "gt_p90_mm": gt.get("p90_mm"),
+            "gt_mean_mm": gt_ev.get("mean_mm"), "gt_median_mm": gt_ev.get("median_mm"),
+            "gt_p90_mm": gt_ev.get("p90_mm"),
             "n_calyces": cls.get("n_calyces"), "n_correct": cls.get("n_correct"),
             "localize_s": loc_s,
             "s_per_frame": loc_s / len(poses) if loc_s and len(poses) else None,
@@ -217,8 +231,8 @@ def print_tables(report: dict) -> None:
     for name, rep in report.items():
         for r in rep["reference"]:
             t = r["timings_s"]
-            steps = " / ".join(_f(t.get(k), ".0f") for k in ("features", "retrieval", "matching",
-                                                              "mapping"))
+            steps = " / ".join(_f(t.get(f"{k}_s"), ".0f") for k in ("features", "retrieval",
+                                                                     "matching", "mapping"))
             per = (r["reconstruct_s"] / r["n_keyframes"]) if r["reconstruct_s"] and r["n_keyframes"] else None
             if not r["accepted"]:
                 print(f"| {name} | {r['phantom']} | {r['n_keyframes']} | refused: {r['error'][-90:]} "
@@ -254,6 +268,8 @@ def main() -> int:
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--try-blurred", action="store_true",
                     help="localize the query frames below the sharpness cut too")
+    ap.add_argument("--blur-px", type=float, default=8.0,
+                    help="with ground truth: frames blurred over this many pixels count as blurred")
     ap.add_argument("--report-only", action="store_true", help="print what is there, run nothing")
     ap.add_argument("--json", type=Path, help="write the tables' rows here too")
     args = ap.parse_args()
@@ -272,7 +288,9 @@ def main() -> int:
         if not args.report_only:
             wall = run_config(name, data, args.out.resolve(), over, args.cores, args.try_blurred)
         results = args.out.resolve() / name / "results"
-        queries = query_rows(results, float((config.get("localize") or {}).get("min_sharpness_rel", MIN_SHARPNESS_REL)))
+        cut = float((config.get("localize") or {}).get("min_sharpness_rel", MIN_SHARPNESS_REL))
+        gt_dir = Path(config["ground_truth"]) if config.get("ground_truth") else None
+        queries = query_rows(results, cut, gt_dir, args.blur_px)
         report[name] = {"wall_s": wall, "reference": reference_rows(results),
                         "queries": queries, "pooled": pooled(queries)}
     print_tables(report)
