@@ -98,6 +98,21 @@ def evaluate_ground_truth(poses, gt_path: str | os.PathLike, gross_mm: float = G
     return out
 
 
+def blurred_frames(frames, gt_path: str | os.PathLike, blur_px: float = 8.0) -> np.ndarray:
+    """(n,) bool for the frame numbers ``frames`` (n,): True where the synthetic renderer smeared
+    the frame over ``blur_px`` pixels or more (its ground-truth column ``n_subframes``: about one
+    sub-frame per pixel of image motion during the exposure, at most 16). On the demo cohort
+    ordinary frames have 4-5 px of blur at 256 px and the erratic stretches 8-16, while the
+    workflow's sharpness cut (``localize.min_sharpness_rel``) marks almost none of them."""
+    gt = pq.read_table(gt_path, columns=["frame", "n_subframes"])
+    blur = dict(zip(gt["frame"].to_pylist(), gt["n_subframes"].to_pylist()))
+    frames = [int(f) for f in np.asarray(frames).tolist()]
+    missing = [f for f in frames if f not in blur]
+    if missing:
+        raise ValueError(f"{gt_path}: no ground truth for {len(missing)} frames (e.g. frame {missing[0]})")
+    return np.array([blur[f] >= blur_px for f in frames], bool)
+
+
 def evaluate_em(poses, em_path: str | os.PathLike, seed: int = 0) -> dict | None:
     """The paper's EM pose error of the localized (not interpolated) frames, or None with fewer
     than 10 of them."""

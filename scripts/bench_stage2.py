@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from calyxcheck.camera import Camera
-from calyxcheck.evaluation import ground_truth_errors
+from calyxcheck.evaluation import blurred_frames, evaluate_classification, ground_truth_errors
 from calyxcheck.localization import (
     ReferenceIndex,
     finish_track,
@@ -67,7 +67,8 @@ def _frames(frames_dir: Path, width: int | None, cut_rel: float, max_frames: int
 
 
 def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: int,
-              width: int | None, gt_dir: Path | None, cache: dict, max_frames: int | None = None) -> dict:
+              width: int | None, gt_dir: Path | None, cache: dict, max_frames: int | None = None,
+              annotations: Path | None = None, blur_px: float = 8.0) -> dict:
     ref = results / "reference" / _phantom(video)
     if ref not in cache:
         cache[ref] = (ReferenceIndex.from_dir(ref, conf),
@@ -90,7 +91,7 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     t1 = time.perf_counter()
     vis = visibility_table(mesh, camera, raw_mask > 127, poses, None)
     t2 = time.perf_counter()
-    visitation_table(vis, poses, calyces, video, None)
+    visits = visitation_table(vis, poses, calyces, video, None)
     t3 = time.perf_counter()
     n = poses.num_rows
     meta = json.loads(poses.schema.metadata[b"localization"])
@@ -101,10 +102,21 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
               for k in ("features_s", "retrieval_s", "matching_s", "pnp_s")},
            "localized": float(np.mean(poses["localized"].to_numpy()))}
     if gt_dir is not None and (gt_dir / "poses" / f"{video}.parquet").is_file():
-        err = ground_truth_errors(poses, gt_dir / "poses" / f"{video}.parquet")
+        gt_path = gt_dir / "poses" / f"{video}.parquet"
+        err = ground_truth_errors(poses, gt_path)
         out.update(err_mean=float(err.mean()), err_median=float(np.median(err)),
                    err_p90=float(np.percentile(err, 90)), err_max=float(err.max()),
                    n_gross=int((err > 10).sum()))
+        # a pose of its own (not interpolated) on the frames the renderer blurred, and the rest
+        blurred = blurred_frames(poses["frame"].to_numpy(), gt_path, blur_px)
+        real = poses["localized"].to_numpy() & ~poses["interpolated"].to_numpy()
+        out.update(n_blurred=int(blurred.sum()),
+                   loc_blurred=float(real[blurred].mean()) if blurred.any() else float("nan"),
+                   loc_sharp=float(real[~blurred].mean()) if (~blurred).any() else float("nan"))
+    if annotations is not None:
+        cls = evaluate_classification(visits, annotations, video)
+        if cls is not None:
+            out.update(n_calyces=cls["n_calyces"], n_correct=cls["n_correct"])
     return out
 
 
@@ -119,6 +131,12 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="cores for one video (the rule's threads)")
     ap.add_argument("--width", type=int, default=None, help="upscale query frames to this width (px)")
     ap.add_argument("--repeat", type=int, default=1, help="repeats; medians are printed")
+    ap.add_argument("--annotations", type=Path, default=None,
+                    help="annotation sheet: also the calyx classification of each video (of the "
+                         "frames run, so only meaningful without --max-frames)")
+    ap.add_argument("--blur-px", type=float, default=8.0,
+                    help="with --ground-truth: frames the renderer blurred over this many px are "
+                         "'blurred' (calyxcheck.evaluation.blurred_frames)")
     ap.add_argument("--max-frames", type=int, default=None,
                     help="only the first N frames of each video (for slow configurations)")
     args = ap.parse_args(argv)
@@ -138,7 +156,8 @@ def main(argv=None) -> int:
     for r in range(args.repeat):
         for v in videos:
             rows[v].append(run_video(results, v, intr, conf, args.threads, args.width,
-                                     args.ground_truth, cache, args.max_frames))
+                                     args.ground_truth, cache, args.max_frames,
+                                     args.annotations, args.blur_px))
             print(f"# repeat {r + 1}/{args.repeat} {v}: {rows[v][-1]['localize_ms']:.1f} ms/frame "
                   "localize", file=sys.stderr)
 
@@ -164,6 +183,15 @@ def main(argv=None) -> int:
     print(f"{'pooled':<22}{'':>5}{tot_frames:>7}{tot['features_ms'] / tot_frames:>8.1f}"
           f"{tot['localize_ms'] / tot_frames:>8.1f}{tot['visibility_ms'] / tot_frames:>8.1f}"
           f"{tot['visitation_ms'] / tot_frames:>8.2f}{per:>8.1f}{1000 / per:>7.1f}")
+    if any("n_blurred" in rows[v][0] or "n_calyces" in rows[v][0] for v in videos):
+        print(f"\n{'video':<22}{'sharp':>7}{'loc %':>7}{'blurred':>8}{'loc %':>7}{'calyces right':>15}")
+        for v in videos:
+            f = rows[v][0]
+            cal = f"{f['n_correct']}/{f['n_calyces']}" if "n_calyces" in f else "-"
+            print(f"{v:<22}{f['frames'] - f.get('n_blurred', 0):>7}{100 * f.get('loc_sharp', float('nan')):>7.1f}"
+                  f"{f.get('n_blurred', 0):>8}{100 * f.get('loc_blurred', float('nan')):>7.1f}{cal:>15}")
+        print(f"(blurred: the renderer smeared the frame over {args.blur_px:g} px or more; loc %: "
+              "a pose of its own, not interpolated)")
     print("(s/1000: stage-2 seconds per 1000 frames = the sum of the three steps' ms per frame; "
           "feat ms is inside loc ms, and runs in worker threads when threads >= 2)")
     print("\nlocalize by step, ms per frame (thread time; medians over repeats, pooled over videos)")

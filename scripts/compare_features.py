@@ -45,6 +45,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import yaml
 
+from calyxcheck.evaluation import blurred_frames
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
@@ -166,10 +168,7 @@ def query_rows(results: Path, cut_rel: float, gt_dir: Path | None, blur_px: floa
         frames = pq.read_table(results / "frames" / video / "frames.parquet").to_pandas()
         gt_path = gt_dir / "poses" / f"{video}.parquet" if gt_dir else None
         if gt_path is not None and gt_path.is_file():
-            # the renderer's motion blur: ~1 sub-frame per pixel of image motion in the exposure
-            gt = pq.read_table(gt_path, columns=["frame", "n_subframes"]).to_pandas()
-            blur = dict(zip(gt["frame"], gt["n_subframes"]))
-            blurred = np.array([blur[f] >= blur_px for f in poses["frame"]], bool)
+            blurred = blurred_frames(poses["frame"].to_numpy(), gt_path, blur_px)
         else:
             sharp_by_frame = dict(zip(frames["frame"], frames["sharpness"]))
             s = np.array([sharp_by_frame[f] for f in poses["frame"]], float)

@@ -361,3 +361,19 @@ def test_same_seed_same_bytes(cohort, tmp_path):
     sa = json.loads((cohort / "ground_truth" / "cohort.json").read_text())
     sb = json.loads((tmp_path / "ground_truth" / "cohort.json").read_text())
     assert sa["videos"] == sb["videos"] and sa["phantoms"] == sb["phantoms"]
+
+
+def test_blurred_frames_are_those_the_renderer_smeared(cohort):
+    """calyxcheck.evaluation.blurred_frames reads the renderer's own blur (n_subframes) from the
+    ground truth: the frames at or over the bound, and a clear error for a frame it lacks."""
+    from calyxcheck.evaluation import blurred_frames
+
+    path = next(iter(sorted((cohort / "ground_truth" / "poses").glob("*.parquet"))))
+    gt = pq.read_table(path, columns=["frame", "n_subframes"])
+    frames, subs = gt["frame"].to_numpy(), gt["n_subframes"].to_numpy()
+    bound = float(np.median(subs))
+    got = blurred_frames(frames[::-1], path, bound)
+    np.testing.assert_array_equal(got, (subs >= bound)[::-1])
+    assert 0 < got.sum() < len(got)
+    with pytest.raises(ValueError, match=f"{path.name}.*frame {int(frames.max()) + 1}"):
+        blurred_frames([int(frames.max()) + 1], path)
