@@ -149,7 +149,10 @@ def reference_rows(results: Path) -> list[dict]:
             log = results / "logs" / "register" / f"{phantom}.log"
             errs = [ln for ln in (log.read_text().splitlines() if log.is_file() else [])
                     if "Error" in ln or "failed" in ln]
-            row["error"] = errs[-1] if errs else "no accuracy.json"
+            # "...Error: <sfm path>: what was wrong (...)" -> what was wrong
+            msg = errs[-1].split("Error: ", 1)[-1] if errs else "no accuracy.json"
+            row["error"] = msg.split(": ", 1)[-1] if msg.startswith("/") else msg
+            row["registered_fraction"] = r.get("registered_fraction")
         rows.append(row)
     return rows
 
@@ -234,8 +237,9 @@ def print_tables(report: dict) -> None:
                                                                      "matching", "mapping"))
             per = (r["reconstruct_s"] / r["n_keyframes"]) if r["reconstruct_s"] and r["n_keyframes"] else None
             if not r["accepted"]:
-                print(f"| {name} | {r['phantom']} | {r['n_keyframes']} | refused: {r['error'][-90:]} "
-                      f"| | | | | | {steps} | {_f(r['reconstruct_s'], '.0f')} | {_f(per, '.2f')} |")
+                print(f"| {name} | {r['phantom']} | {r['n_keyframes']} | {_f(r['registered_fraction'])} "
+                      f"| refused: {r['error'][:170]}… | | | | | {steps} "
+                      f"| {_f(r['reconstruct_s'], '.0f')} | {_f(per, '.2f')} |")
                 continue
             print(f"| {name} | {r['phantom']} | {r['n_keyframes']} | {_f(r['registered_fraction'])} "
                   f"| {_f(r['chamfer_mean_mm'])} | {_f(r['hausdorff99_mm'], '.2f')} "
