@@ -46,6 +46,7 @@ import pyarrow.parquet as pq
 import yaml
 
 from calyxcheck.evaluation import blurred_frames
+from calyxcheck.io import read_sheet
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -61,11 +62,6 @@ CONFIGS = {
 MIN_SHARPNESS_REL = 0.35
 #: sheet columns holding paths (relative ones are relative to the sheet's folder)
 PATH_COLUMNS = ("path", "em_path", "ct_path", "calyx_table")
-
-
-def _read_tsv(path: Path) -> list[dict]:
-    with open(path, newline="") as fh:
-        return list(csv.DictReader(fh, delimiter="\t"))
 
 
 def _write_tsv(path: Path, rows: list[dict], fields: list[str]) -> None:
@@ -85,9 +81,9 @@ def subset_sheets(config: dict, data: Path, phantoms: list[str] | None, out: Pat
     for key, col in (("samples", "phantom_id"), ("phantoms", "phantom_id")):
         src = Path(config[key])
         src = src if src.is_absolute() else data / src
-        with open(src, newline="") as fh:
-            fields = next(csv.reader(fh, delimiter="\t"))
-        rows = [r for r in _read_tsv(src) if r[col] in phantoms]
+        every = read_sheet(src)
+        fields = list(every[0]) if every else []
+        rows = [r for r in every if r[col] in phantoms]
         for r in rows:   # the copy lives elsewhere: cells relative to the sheet made absolute
             for c in PATH_COLUMNS:
                 if r.get(c) and not Path(r[c]).is_absolute():
@@ -126,7 +122,7 @@ def run_config(name: str, data: Path, out: Path, over: dict, cores: int, try_blu
 def _bench_s(path: Path) -> float | None:
     if not path.is_file():
         return None
-    rows = _read_tsv(path)
+    rows = read_sheet(path)
     return float(rows[-1]["s"]) if rows else None
 
 
