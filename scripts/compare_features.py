@@ -280,7 +280,9 @@ def main() -> int:
     data = args.data.resolve()
     config = yaml.safe_load((data / "config.yaml").read_text())
     phantoms = [p.strip() for p in args.phantoms.split(",")] if args.phantoms else None
-    over = subset_sheets(config, data, phantoms, args.out.resolve() / "sheets")
+    # --report-only writes nothing: OUT/sheets may be what the stored results were made from
+    over = {} if args.report_only else subset_sheets(config, data, phantoms,
+                                                     args.out.resolve() / "sheets")
     report = {}
     for name in names:
         wall = None
