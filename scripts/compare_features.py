@@ -26,9 +26,10 @@ in the workflow, and only interpolated.
 
 A finished configuration is not run again (Snakemake finds its outputs), so the script can be
 stopped and restarted; ``--report-only`` prints the tables of what is there. On a 2-core CPU
-``aliked-lightglue`` costs ~3 h per demo phantom (LightGlue ~0.38 s per pair on 2 threads, ~17 000
-reference pairs, then ~2 s per query frame); on a GPU, minutes. Quote the CPU times as this
-machine's, beside SIFT's from the same run.
+``aliked-lightglue`` costs ~3 h per demo phantom (measured on demo seed 7 phantom A: 82 min of
+matching for 17 250 reference pairs, 0.29 s per pair on 2 threads, then ~3.3 s per query
+frame); on a GPU, minutes. Quote the CPU times as this machine's, beside SIFT's from the same
+run.
 """
 
 from __future__ import annotations
