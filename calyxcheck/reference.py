@@ -163,7 +163,7 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     ``sfm_dir`` only names the model in messages."""
     import pycolmap
 
-    from .refine import refine_piecewise
+    from .refine import largest_run_points, refine_piecewise
     from .registration import DEFAULT_CONF as REG_DEFAULTS
 
     conf = dict(conf)
@@ -189,7 +189,19 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     try:
         result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
     except RegistrationError as e:
-        raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
+        if not piecewise or manual:
+            raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
+        # a model that drifts or breaks too much for one similarity: its longest run alone
+        # starts the piecewise correction (which places the rest; the checks below judge it)
+        sub, n_run = largest_run_points(rec, keyframes, piecewise_conf)
+        log.warning("%s: the whole model fits %s under no similarity (%s); registering its "
+                    "longest run (%d keyframes, %d points) alone", sfm_dir, mesh_ply, e, n_run, len(sub))
+        try:
+            result = register_to_mesh(sub, verts, faces, reg_conf)
+        except RegistrationError as e2:
+            raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}; its longest "
+                                    f"run ({n_run} keyframes) alone: {e2}") from None
+        result["global_from"] = {"longest_run_keyframes": n_run, "whole_model": str(e)}
     T = np.asarray(result["ct_from_sfm"], float)
     scale, R, t = similarity_parts(T)
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))

@@ -398,6 +398,24 @@ def _search_segment_scales(wall: _Wall, Xs: list[np.ndarray], T_seg: list[np.nda
 
 
 # ---------------------------------------------------------------------- the stage
+def largest_run_points(rec, keyframes_table, conf: dict | None = None) -> tuple[np.ndarray, int]:
+    """The SfM points of the model's longest run (a stretch of one video between two breaks,
+    :func:`refine_piecewise`'s structure): (n, 3) points, in the model's units, that at least
+    half of their observations place in that run, and the run's keyframe count.
+
+    A drifting model as a whole may fit the CT wall under no similarity (demo seed 0 phantom B:
+    7 runs, 9 mm jumps at the breaks), while its longest run does (468 keyframes, cameras
+    0.44 mm from the truth): a start for the piecewise correction, which places the rest."""
+    conf = merge_conf(DEFAULT_CONF, conf, "refine")
+    st = _structure(rec, _keyframe_rows(keyframes_table), conf)
+    if not st["runs"]:
+        return np.zeros((0, 3)), 0
+    run = set(max(st["runs"], key=len))
+    pts = [p.xyz for p in rec.points3D.values()
+           if 2 * sum(el.image_id in run for el in p.track.elements) >= p.track.length()]
+    return np.asarray(pts, float).reshape(-1, 3), len(run)
+
+
 def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, keyframes_table,
                      conf: dict | None = None):
     """Correct a CT-registered SfM model piecewise against the CT wall.
