@@ -202,6 +202,7 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
             raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}; its longest "
                                     f"run ({n_run} keyframes) alone: {e2}") from None
         result["global_from"] = {"longest_run_keyframes": n_run, "whole_model": str(e)}
+        piecewise_conf = {**piecewise_conf, "runs_as_groups": True}
     T = np.asarray(result["ct_from_sfm"], float)
     scale, R, t = similarity_parts(T)
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))

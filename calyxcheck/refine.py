@@ -67,6 +67,9 @@ DEFAULT_CONF = {
     "reregister_above_outside": 0.05,  # ... or a larger outside fraction
     "registration": {},             # overrides of registration.DEFAULT_CONF for that step
     "place_groups": True,           # place the other groups from their breaks + the wall
+    # each run a group of its own, placed from its breaks (register sets it where the global
+    # similarity came from the longest run alone: the other runs are off by the model's drift)
+    "runs_as_groups": False,
     "place_scale_ratio": 1.2,       # placement scales: the anchor's correction ×/÷ this, and ×1
     "place_iterations": 10,         # anchored ICP iterations per cut-off and hypothesis
     "place_distances_mm": [8.0, 4.0, 2.0],  # coarse-to-fine cut-offs of the placement ICP
@@ -274,6 +277,8 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
             a = parent[a]
         return a
     for (a, b), n in share.items():
+        if conf["runs_as_groups"]:      # every run placed on its own
+            break
         if n >= conf["group_share_fraction"] * max(1, min(run_pts[a], run_pts[b])):
             parent[find(a)] = find(b)
     roots = sorted({find(k) for k in range(len(runs))})
