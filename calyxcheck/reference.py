@@ -91,9 +91,9 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
 
     conf = dict(conf)
     attempts = int(conf.pop("remap_attempts", 2))
-    rec = pycolmap.Reconstruction(sfm_dir)
     try:
-        rec, result = _register_model(rec, sfm_dir, mesh_ply, conf, manual, keyframes, em_tracks)
+        rec, result = _register_any_start(lambda: pycolmap.Reconstruction(sfm_dir), sfm_dir,
+                                          mesh_ply, conf, manual, keyframes, em_tracks)
     except TrustError as first:
         if not remap or manual or attempts <= 0:
             raise
@@ -116,6 +116,8 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
     """``attempts`` new mappings of the reference database (mapper seeds after those
     reconstruct tried) until one registers and passes the checks -> (model in CT, result)."""
     import tempfile
+
+    import pycolmap
 
     from .reconstruction import map_database
 
@@ -142,9 +144,13 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
                 errors.append(f"mapping with seed {seed} gave no model")
                 continue
             n_reg, reproj = rec.num_reg_images(), float(rec.compute_mean_reprojection_error())
+            (tmp / "model").mkdir()
+            rec.write(tmp / "model")    # a fresh copy for each start (_register_any_start)
             try:
-                rec, result = _register_model(rec, f"{sfm_dir} (mapped again, seed {seed})", mesh_ply,
-                                              conf, None, keyframes, em_tracks)
+                rec, result = _register_any_start(
+                    lambda: pycolmap.Reconstruction(tmp / "model"),
+                    f"{sfm_dir} (mapped again, seed {seed})", mesh_ply, conf, None, keyframes,
+                    em_tracks)
             except RegistrationError as e:
                 errors.append(str(e))
                 continue
@@ -156,14 +162,65 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
                             + f" ({attempts} new mapping(s) tried, register.remap_attempts)")
 
 
+def _register_any_start(load, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict | None,
+                        keyframes: str | None, em_tracks: dict[str, str] | None):
+    """:func:`_register_model` from the whole model; where that fails (no similarity fits, or a
+    check refuses the corrected model) and the piecewise correction is on, again from the
+    model's longest run (a fresh ``load()``: the first try moved the model). The error of both
+    is a :class:`TrustError` (a new mapping may help) where either was one."""
+    try:
+        return _register_model(load(), sfm_dir, mesh_ply, conf, manual, keyframes, em_tracks)
+    except RegistrationError as first:
+        if manual or keyframes is None or not conf.get("piecewise", True):
+            raise
+        log.warning("%s\n-> registering from the model's longest run instead", first)
+        try:
+            rec, result = _register_model(load(), sfm_dir, mesh_ply, conf, None, keyframes,
+                                          em_tracks, start="longest_run")
+        except RegistrationError as second:
+            kind = TrustError if isinstance(first, TrustError) or isinstance(second, TrustError) \
+                else RegistrationError
+            raise kind(f"{first} -- then, from its longest run: {second}") from None
+    result["global_from"]["whole_model"] = str(first)
+    return rec, result
+
+
+def _register_longest_run(rec, sfm_dir: str, mesh_ply: str, verts: np.ndarray, faces: np.ndarray,
+                          reg_conf: dict, keyframes: str, piecewise_conf: dict,
+                          why: str | None = None) -> tuple[dict, dict]:
+    """The global similarity from the model's longest run alone -> (register_to_mesh's result,
+    the piecewise options with every run a group of its own).
+
+    A model that drifts or breaks may fit the CT wall under no one similarity while its longest
+    run (a stretch of one video between two breaks) does; the piecewise correction then places
+    every other run on its own, from its breaks or the 3D points it shares with runs already
+    placed, and the checks judge the result."""
+    from .refine import largest_run_points
+
+    sub, n_run = largest_run_points(rec, keyframes, piecewise_conf)
+    log.warning("%s: registering its longest run (%d keyframes, %d points) alone; the piecewise "
+                "correction places the other runs one by one", sfm_dir, n_run, len(sub))
+    try:
+        result = register_to_mesh(sub, verts, faces, reg_conf)
+    except RegistrationError as e:
+        raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: "
+                                + (f"{why}; " if why else "")
+                                + f"its longest run ({n_run} keyframes) alone: {e}") from None
+    result["global_from"] = {"longest_run_keyframes": n_run, "whole_model": why}
+    return result, {**piecewise_conf, "runs_as_groups": True}
+
+
 def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict | None,
-                    keyframes: str | None, em_tracks: dict[str, str] | None):
+                    keyframes: str | None, em_tracks: dict[str, str] | None,
+                    start: str = "model"):
     """One model through the global similarity, the piecewise correction and the checks of
     :func:`register_main` -> (the model, moved into CT mm; the registration.json dict).
-    ``sfm_dir`` only names the model in messages."""
+    ``sfm_dir`` only names the model in messages. ``start``: the global similarity from the
+    whole model ("model"; its longest run where the whole fits under none) or from its longest
+    run ("longest_run", :func:`_register_longest_run`; needs the piecewise correction)."""
     import pycolmap
 
-    from .refine import largest_run_points, refine_piecewise
+    from .refine import refine_piecewise
     from .registration import DEFAULT_CONF as REG_DEFAULTS
 
     conf = dict(conf)
@@ -186,23 +243,14 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     if piecewise:
         # the best global hypothesis, judged after the piecewise correction rather than now
         reg_conf = {**reg_conf, "min_fitness": 0.0, "max_rmse_mm": 1e9, "max_outside_fraction": 1.0}
-    try:
-        result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
-    except RegistrationError as e:
-        if not piecewise or manual:
-            raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
-        # a model that drifts or breaks too much for one similarity: its longest run alone
-        # starts the piecewise correction (which places the rest; the checks below judge it)
-        sub, n_run = largest_run_points(rec, keyframes, piecewise_conf)
-        log.warning("%s: the whole model fits %s under no similarity (%s); registering its "
-                    "longest run (%d keyframes, %d points) alone", sfm_dir, mesh_ply, e, n_run, len(sub))
+    if start == "longest_run":
+        result, piecewise_conf = _register_longest_run(rec, sfm_dir, mesh_ply, verts, faces,
+                                                       reg_conf, keyframes, piecewise_conf)
+    else:
         try:
-            result = register_to_mesh(sub, verts, faces, reg_conf)
-        except RegistrationError as e2:
-            raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}; its longest "
-                                    f"run ({n_run} keyframes) alone: {e2}") from None
-        result["global_from"] = {"longest_run_keyframes": n_run, "whole_model": str(e)}
-        piecewise_conf = {**piecewise_conf, "runs_as_groups": True}
+            result = register_to_mesh(pts, verts, faces, reg_conf, initial=initial, landmarks=landmarks)
+        except RegistrationError as e:
+            raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: {e}") from None
     T = np.asarray(result["ct_from_sfm"], float)
     scale, R, t = similarity_parts(T)
     rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))

@@ -70,6 +70,7 @@ DEFAULT_CONF = {
     # each run a group of its own, placed from its breaks (register sets it where the global
     # similarity came from the longest run alone: the other runs are off by the model's drift)
     "runs_as_groups": False,
+    "place_min_shared_points": 20,  # ... and from >= this many 3D points shared with placed ones
     "place_scale_ratio": 1.2,       # placement scales: the anchor's correction ×/÷ this, and ×1
     "place_iterations": 10,         # anchored ICP iterations per cut-off and hypothesis
     "place_distances_mm": [8.0, 4.0, 2.0],  # coarse-to-fine cut-offs of the placement ICP
@@ -291,10 +292,16 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
 # ---------------------------------------------------------------------- anchored ICP
 def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.ndarray,
                   anchors_dst: np.ndarray, conf: dict, iterations: int,
-                  distances: list[float] | None = None) -> np.ndarray | None:
-    """ICP of the points X (current CT coords) with break anchors, from the correction T;
+                  distances: list[float] | None = None,
+                  anchor_w: np.ndarray | None = None) -> np.ndarray | None:
+    """ICP of the points X (current CT coords) with anchors (break camera centres, shared 3D
+    points: where the correction must map them), from the correction T; ``anchor_w`` (n_a,)
+    their relative weights (None: equal); together they weigh ``jump_weight`` x the wall term.
     None if the scale runs more than ``max_scale_change`` from the start (collapse)."""
     wa = float(conf["jump_weight"])
+    if len(anchors_src):
+        aw = np.ones(len(anchors_src)) if anchor_w is None else np.asarray(anchor_w, float)
+        aw = aw / aw.sum()
     s0 = similarity_parts(T)[0]
     cutoffs = [conf["max_distance_mm"]] if not distances else list(distances)
     for it in range(iterations * len(cutoffs)):
@@ -308,7 +315,7 @@ def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.nda
         if len(anchors_src):
             src.append(anchors_src)
             dst.append(anchors_dst)
-            ww.append(np.full(len(anchors_src), wa * max(w.sum(), 1.0) / len(anchors_src)))
+            ww.append(wa * max(w.sum(), 1.0) * aw)
         try:
             T_new = weighted_umeyama(np.concatenate(src), np.concatenate(dst), np.concatenate(ww))
         except ValueError:
@@ -322,12 +329,16 @@ def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.nda
 
 def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_dst: np.ndarray,
                  T_init: np.ndarray, s_ref: float, conf: dict,
-                 rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    """Best correction of one group from rotation hypotheses about its break points."""
+                 rng: np.random.Generator,
+                 anchor_w: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Best correction of one group from rotation hypotheses about its anchors (break camera
+    centres, shared 3D points; ``anchor_w`` their relative weights, None: equal)."""
     if len(X) > conf["place_points"]:
         X = X[rng.choice(len(X), int(conf["place_points"]), replace=False)]
-    c_src = anchors_src.mean(axis=0)
-    c_dst = anchors_dst.mean(axis=0)
+    aw = np.ones(len(anchors_src)) if anchor_w is None else np.asarray(anchor_w, float)
+    aw = aw / aw.sum()
+    c_src = aw @ anchors_src
+    c_dst = aw @ anchors_dst
     _, R0, _ = similarity_parts(T_init)
     rots = [np.eye(3)] + [G for G in Rotation.create_group("I").as_matrix()
                           if not np.allclose(G, np.eye(3))]
@@ -339,13 +350,12 @@ def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_ds
             R = G @ R0
             T = _sim(s, R, c_dst - s * R @ c_src)
             T = _anchored_icp(wall, X, T, anchors_src, anchors_dst, conf,
-                              int(conf["place_iterations"]), conf["place_distances_mm"])
+                              int(conf["place_iterations"]), conf["place_distances_mm"], aw)
             if T is None:
                 continue
             Y = apply_similarity(T, X)
             q = _quality(wall, Y, conf)
-            res = float(np.mean(np.linalg.norm(apply_similarity(T, anchors_src) - anchors_dst,
-                                               axis=1)))
+            res = float(aw @ np.linalg.norm(apply_similarity(T, anchors_src) - anchors_dst, axis=1))
             score = (q["median_distance_mm"] + conf["outside_weight_mm"] * q["outside_fraction"]
                      + conf["anchor_weight_mm"] * res)
             if best is None or score < best[0]:
@@ -354,7 +364,7 @@ def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_ds
         return None, {"collapsed": True}
     # the winner, refined longer
     T = _anchored_icp(wall, X, best[1], anchors_src, anchors_dst, conf,
-                      3 * int(conf["place_iterations"]))
+                      3 * int(conf["place_iterations"]), anchor_w=aw)
     return (best[1] if T is None else T), best[2]
 
 
@@ -507,36 +517,88 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
 
     placed = {anchor}
     report["placement"] = {}
+    unplaced: list[int] = []        # images of small unconnected groups: deregistered
     if conf["place_groups"]:
+        # per good point: observations per group (a group's segments), for the shared-point anchors
+        pt_groups = []
+        for pid, cnt in zip(st["pids"], st["obs"]):
+            if pid not in good:
+                continue
+            gc = collections.Counter()
+            for j, n in cnt.items():
+                gc[seg_group[j]] += n
+            if len(gc) > 1:
+                pt_groups.append((xyz[pid], gc))
         pending = set(range(st["n_groups"])) - placed
         while pending:
-            progress = False
+            best = None
             for g in sorted(pending):
-                src, dst = [], []
+                if len(gpts.get(g, ())) < conf["min_points"]:
+                    continue
+                b_src, b_dst = [], []
                 for a, b in st["breaks"]:
                     ga = st["group_of_run"][_run_index(st, a)]
                     gb = st["group_of_run"][_run_index(st, b)]
                     for me, other, im_me, im_other in ((ga, gb, a, b), (gb, ga, b, a)):
                         if me == g and other in placed:
-                            src.append(centre[im_me])
-                            dst.append(apply_similarity(T_group[other], centre[im_other][None])[0])
-                if not src or len(gpts.get(g, ())) < conf["min_points"]:
+                            b_src.append(centre[im_me])
+                            b_dst.append(apply_similarity(T_group[other], centre[im_other][None])[0])
+                # 3D points this group and a placed one both observe: one place in reality,
+                # so the correction must map them where the placed group's does (ref2's runs
+                # have no break to ref1's; demo seed 0 phantom B)
+                p_src, p_dst = [], []
+                for x, gc in pt_groups:
+                    if g in gc:
+                        h = max((h for h in gc if h in placed), key=lambda h: gc[h], default=None)
+                        if h is not None:
+                            p_src.append(x)
+                            p_dst.append(apply_similarity(T_group[h], x[None])[0])
+                if len(p_src) < conf["place_min_shared_points"]:
+                    p_src, p_dst = [], []
+                if not b_src and not p_src:
                     continue
-                T, info = _place_group(wall, gpts[g], np.array(src), np.array(dst),
-                                       T_group[anchor], s_ref, conf, rng)
-                if T is None:          # every hypothesis collapsed: the anchor's correction
-                    T = T_group[anchor].copy()
-                T_group[g] = T
-                report["placement"][int(g)] = {**info, "n_anchors": len(src),
-                                               "scale": similarity_parts(T)[0]}
-                placed.add(g)
-                pending.discard(g)
-                progress = True
-            if not progress:   # unconnected groups: the anchor's correction
+                key = (len(b_src) > 0, len(p_src))
+                if best is None or key > best[0]:
+                    best = (key, g, b_src, b_dst, p_src, p_dst)
+            if best is None:   # unconnected groups: the anchor's correction
                 for g in pending:
                     T_group[g] = T_group[anchor].copy()
                     report["placement"][int(g)] = {"unconnected": True}
+                    if len(gpts.get(g, ())) < conf["min_points"]:
+                        # too few points to place and nothing to place them by (demo seed 0
+                        # phantom B: a run of one keyframe, 224 mm off): deregistered
+                        unplaced += [iid for k, run in enumerate(st["runs"])
+                                     if st["group_of_run"][k] == g for iid in run]
                 break
+            _, g, b_src, b_dst, p_src, p_dst = best
+            if len(p_src) > conf["place_points"]:
+                keep = rng.choice(len(p_src), int(conf["place_points"]), replace=False)
+                p_src, p_dst = [p_src[k] for k in keep], [p_dst[k] for k in keep]
+            # each kind of anchor on its own, the better fit to the wall kept: mixed, the points
+            # seen across a break (the ones the mapper got wrong there) pulled ref1's second run
+            # of demo seed 0 phantom B 40 % outside the lumen; a break alone placed ref2's
+            # second run of seed 0 phantom A at half the scale (fitness 0.59)
+            tries = []
+            for kind, a_src, a_dst in (("breaks", b_src, b_dst), ("shared_points", p_src, p_dst)):
+                if not a_src:
+                    continue
+                T, info = _place_group(wall, gpts[g], np.array(a_src), np.array(a_dst),
+                                       T_group[anchor], s_ref, conf, rng)
+                if T is None:
+                    continue
+                wall_score = info["median_distance_mm"] + conf["outside_weight_mm"] * info["outside_fraction"]
+                tries.append((wall_score, kind, T, info))
+            if tries:
+                _, kind, T, info = min(tries, key=lambda t: t[0])
+            else:                  # every hypothesis collapsed: the anchor's correction
+                kind, T, info = None, T_group[anchor].copy(), {"collapsed": True}
+            T_group[g] = T
+            report["placement"][int(g)] = {**info, "anchors": kind, "n_breaks": len(b_src),
+                                           "n_shared_points": len(p_src),
+                                           "wall_scores": {t[1]: round(t[0], 3) for t in tries},
+                                           "scale": similarity_parts(T)[0]}
+            placed.add(g)
+            pending.discard(g)
     else:
         for g in range(st["n_groups"]):
             T_group[g] = T_group[anchor].copy()
@@ -610,9 +672,13 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
 
     # ---- apply
     import pycolmap
-    for iid in st["spikes"]:            # one camera off the path (_structure): not correctable
+    for iid in st["spikes"] + unplaced:  # off the path (_structure), or unplaceable
         rec.deregister_frame(rec.images[iid].frame_id)   # (points left on one image go too)
+    report["n_unplaced"] = len(unplaced)
+    gone = set(unplaced)
     for iid, lst in img_segs.items():
+        if iid in gone:
+            continue
         img = rec.images[iid]
         ws = np.array([w for _, w in lst])
         ws = ws / ws.sum()
