@@ -14,11 +14,16 @@ already mapped into CT by a global similarity, piece by piece against the CT wal
    (the *anchor*) is re-registered to the mesh on its own points by
    :func:`calyxcheck.registration.register_to_mesh` (its global search, thresholds loosened:
    the acceptance is reported, not enforced) when the input fit is poor;
-3. **placement** of every other group: a calyx piece alone fits into the wrong calyx equally
-   well, so it is placed by the temporal continuity across its breaks (the keyframes on both
-   sides of a break are a few mm apart in reality) plus the wall: rotation hypotheses about
-   the break points × a few scales, each refined by the anchored ICP below, scored by the
-   median wall distance, the fraction of points outside the lumen and the anchor residual;
+3. **placement** of every other group, one at a time (groups with a break to a placed one
+   first): a calyx piece alone fits into the wrong calyx equally well, so it is placed by the
+   temporal continuity across its breaks (the keyframes on both sides of a break are a few mm
+   apart in reality), or by the 3D points it shares with placed groups (one place in
+   reality), plus the wall: rotation hypotheses about the anchors × a few scales, each
+   refined by the anchored ICP below, scored by the median wall distance, the fraction of
+   points outside the lumen and the anchor residual; breaks and shared points are tried
+   apart and the better fit to the wall is kept. With ``runs_as_groups`` (set by register
+   when the global similarity came from the longest run alone) every run is a group of its
+   own. A small group (< ``min_points`` wall points) with no anchor is deregistered;
 4. **segments**: each run is split into overlapping windows of ``segment_keyframes``; each
    gets a similarity ``S_j`` (initialised from its group's, or from that scaled where the
    segment's points alone fit the wall markedly better at another scale), and all are refined

@@ -217,3 +217,63 @@ def test_a_lone_camera_off_the_path_is_left_out_not_cut():
     after = np.array([np.linalg.norm(im.projection_center() - gt[name[im.name]])
                       for im in rec.images.values() if im.has_pose])
     assert len(after) == len(rows) - 1 and after.mean() < 0.4, after.mean()
+
+
+def _hinge_second_video(rec, rows, first: int, angle_deg: float, scale: float):
+    """Name the keyframes from ``first`` on a second video, and move that video's part of the
+    model by a similarity about its first camera (a rotation ``angle_deg`` about the vertical
+    and ``scale``): a piece of a drifting model that the start's similarity leaves hinged off.
+    Points only the second video sees move with it; points both see stay (one position, as in
+    a real model). Returns the new rows."""
+    S = np.eye(4)
+    S[:3, :3] = scale * Rotation.from_euler("z", angle_deg, degrees=True).as_matrix()
+    hinge = np.asarray(rec.images[first + 1].projection_center())
+    S[:3, 3] = hinge - S[:3, :3] @ hinge
+    second = {k + 1 for k in range(first, len(rows))}
+    for iid in second:
+        img = rec.images[iid]
+        R = np.asarray(img.cam_from_world().rotation.matrix())
+        Rs = S[:3, :3] / scale
+        c = apply_similarity(S, np.asarray(img.projection_center())[None])[0]
+        img.frame.set_cam_from_world(img.camera_id,
+                                     pycolmap.Rigid3d(pycolmap.Rotation3d(R @ Rs.T), -(R @ Rs.T) @ c))
+    for pid, p in rec.points3D.items():
+        if all(el.image_id in second for el in p.track.elements):
+            p.xyz = apply_similarity(S, np.asarray(p.xyz)[None])[0]
+    rec.update_point_3d_errors()
+    return [{**r, "video_id": "v2", "name": r["name"]} if k >= first else r
+            for k, r in enumerate(rows)]
+
+
+def test_a_run_with_no_break_to_the_anchor_is_placed_from_the_points_it_shares():
+    """Two videos, each one run, every run a group of its own (``runs_as_groups``, as register
+    sets it when the longest run started the registration): the second video's part of the
+    model is hinged 30 deg and x1.15 off about where the videos meet (as ref2's runs of demo
+    seed 0 phantom B, which have no break to ref1's). Placed from the 3D points both videos
+    see, both videos come within 0.5 mm (mean) of the truth; not placed (the anchor's
+    correction), the joint refinement leaves them more than 3 mm off.
+
+    The shared points keep the first video's positions, so the hinge makes them reproject
+    off in the second video's images; ``max_error_px`` is opened so that they count (in a
+    mapped model they reproject in both)."""
+    verts, faces = _torus()
+    out = {}
+    for label, extra in (("placed", {}), ("not placed", {"place_min_shared_points": 10**9})):
+        rec, rows, gt = _drifted_model(np.random.default_rng(0))
+        rows = _hinge_second_video(rec, rows, 75, 30.0, 1.15)
+        rec, report = refine_piecewise(rec, verts, faces, rows,
+                                       {"reregister_anchor": False, "segment_keyframes": 20,
+                                        "segment_overlap": 6, "runs_as_groups": True,
+                                        "max_error_px": 1e9, **extra})
+        assert report["n_runs"] == 2 and report["n_groups"] == 2 and report["anchor_group"] == 0
+        frame = {r["name"]: (r["video_id"], r["frame"]) for r in rows}
+        err = {"v1": [], "v2": []}
+        for img in rec.images.values():
+            video, k = frame[img.name]
+            err[video].append(np.linalg.norm(img.projection_center() - gt[k]))
+        out[label] = ({v: float(np.mean(e)) for v, e in err.items()}, report["placement"][1])
+    err, placement = out["placed"]
+    assert placement["anchors"] == "shared_points" and placement["n_shared_points"] >= 20, placement
+    assert max(err.values()) < 0.5, (err, placement)
+    err_off, placement_off = out["not placed"]
+    assert placement_off.get("unconnected") and max(err_off.values()) > 3.0, (err_off, placement_off)
