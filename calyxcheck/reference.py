@@ -181,7 +181,7 @@ def _register_any_start(load, sfm_dir: str, mesh_ply: str, conf: dict, manual: d
             kind = TrustError if isinstance(first, TrustError) or isinstance(second, TrustError) \
                 else RegistrationError
             raise kind(f"{first} -- then, from its longest run: {second}") from None
-    result["global_from"]["whole_model"] = str(first)
+        result["global_from"]["whole_model"] = str(first)
     return rec, result
 
 

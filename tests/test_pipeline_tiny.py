@@ -67,7 +67,8 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
     """The run's registration passed its image and EM checks with the numbers recorded. Then
     the EM track of the reference video is planted with a misplaced piece (the positions of
     its second half moved 12 mm, as a piece of a model slid along a calyx would be): the same
-    model is refused, with a message naming the track."""
+    model is refused, also when registered again from its longest run, with a message naming
+    the track."""
     from calyxcheck.reference import register_main
     from calyxcheck.registration import RegistrationError
 
@@ -91,6 +92,9 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
     text = str(info.value)
     assert f"disagrees with the EM track {bad}" in text, text
     assert "need <= 3 mm" in text and "of them more than 3 mm" in text, text
+    # registered again from its longest run first (a drifting model's way in), refused too
+    assert text.count(f"disagrees with the EM track {bad}") == 2, text
+    assert "-- then, from its longest run:" in text, text
     assert not (tmp_path / "r.json").exists()
 
 
