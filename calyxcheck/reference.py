@@ -77,7 +77,13 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
       fit on 10 % of the frames), mean <= ``max_em_error_mm`` and at most
       ``max_em_outlier_fraction`` of them more than 3 mm off.
 
-    When one of those two fails and ``remap`` is given (``database``, ``image_root``,
+    Where no similarity fits the whole model (scaled ICP leaves the scale range from every
+    start: a model that drifts or breaks, demo seeds 0 B and 9 A) or a check refuses it, the
+    model is registered again from its longest run alone, every other run then placed on its
+    own by the piecewise correction (``registration.json`` "global_from"), and judged by the
+    same checks.
+
+    When one of those two checks still fails and ``remap`` is given (``database``, ``image_root``,
     ``summary``: the reconstruct rule's database, frames folder and reconstruction.json;
     ``num_threads``), the database is mapped again with the next mapper seed, up to
     ``conf['remap_attempts']`` times, and the first new model that passes is the one

@@ -75,7 +75,8 @@ DEFAULT_CONF = {
     # each run a group of its own, placed from its breaks (register sets it where the global
     # similarity came from the longest run alone: the other runs are off by the model's drift)
     "runs_as_groups": False,
-    "place_min_shared_points": 20,  # ... and from >= this many 3D points shared with placed ones
+    "place_min_shared_points": 20,
+    "min_run_keyframes": 30,        # with runs_as_groups: shorter runs are deregistered  # ... and from >= this many 3D points shared with placed ones
     "place_scale_ratio": 1.2,       # placement scales: the anchor's correction ×/÷ this, and ×1
     "place_iterations": 10,         # anchored ICP iterations per cut-off and hypothesis
     "place_distances_mm": [8.0, 4.0, 2.0],  # coarse-to-fine cut-offs of the placement ICP
@@ -535,8 +536,23 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
             if len(gc) > 1:
                 pt_groups.append((xyz[pid], gc))
         pending = set(range(st["n_groups"])) - placed
+        if conf["runs_as_groups"]:
+            # a short run alone fits the wall in the wrong place as well as in the right one
+            # (demo seed 0 phantom A: ref2's last 13 keyframes, placed 6.9 mm off, and the break
+            # terms then pulled the end of the run before them 3-9 mm off): deregistered
+            for k, run in enumerate(st["runs"]):
+                g = st["group_of_run"][k]
+                if len(run) < conf["min_run_keyframes"] and g != anchor:
+                    unplaced += run
+                    pending.discard(g)
+                    T_group[g] = T_group[anchor].copy()
+                    report["placement"][int(g)] = {"short_run_deregistered": len(run)}
+        tried: dict[int, tuple] = {}   # group -> (anchor counts, wall score, kind, T, info)
         while pending:
-            best = None
+            # every pending group placed from what is placed now (again only where its
+            # anchors changed); the best fit to the wall is kept first. Placed in a fixed order
+            # instead, ref2's second run of demo seed 0 phantom A went before ref1's run at
+            # the same calyx and, from its one break, 61 deg off, fitness 0.59
             for g in sorted(pending):
                 if len(gpts.get(g, ())) < conf["min_points"]:
                     continue
@@ -560,12 +576,32 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                             p_dst.append(apply_similarity(T_group[h], x[None])[0])
                 if len(p_src) < conf["place_min_shared_points"]:
                     p_src, p_dst = [], []
-                if not b_src and not p_src:
+                counts = (len(b_src), len(p_src))
+                if counts == (0, 0) or (g in tried and tried[g][0] == counts):
                     continue
-                key = (len(b_src) > 0, len(p_src))
-                if best is None or key > best[0]:
-                    best = (key, g, b_src, b_dst, p_src, p_dst)
-            if best is None:   # unconnected groups: the anchor's correction
+                if len(p_src) > conf["place_points"]:
+                    keep = rng.choice(len(p_src), int(conf["place_points"]), replace=False)
+                    p_src, p_dst = [p_src[k] for k in keep], [p_dst[k] for k in keep]
+                # each kind of anchor on its own, the better fit to the wall kept: mixed, the
+                # points seen across a break (the ones the mapper got wrong there) pulled ref1's
+                # second run of demo seed 0 phantom B 40 % outside the lumen
+                fits = []
+                for kind, a_src, a_dst in (("breaks", b_src, b_dst), ("shared_points", p_src, p_dst)):
+                    if not a_src:
+                        continue
+                    T, info = _place_group(wall, gpts[g], np.array(a_src), np.array(a_dst),
+                                           T_group[anchor], s_ref, conf, rng)
+                    if T is not None:
+                        fits.append((info["median_distance_mm"]
+                                     + conf["outside_weight_mm"] * info["outside_fraction"], kind, T, info))
+                if fits:
+                    score, kind, T, info = min(fits, key=lambda f: f[0])
+                    info = {**info, "wall_scores": {f[1]: round(f[0], 3) for f in fits}}
+                else:              # every hypothesis collapsed: the anchor's correction
+                    score, kind, T, info = math.inf, None, T_group[anchor].copy(), {"collapsed": True}
+                tried[g] = (counts, score, kind, T, info)
+            ready = [g for g in pending if g in tried]
+            if not ready:      # unconnected groups: the anchor's correction
                 for g in pending:
                     T_group[g] = T_group[anchor].copy()
                     report["placement"][int(g)] = {"unconnected": True}
@@ -575,32 +611,11 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                         unplaced += [iid for k, run in enumerate(st["runs"])
                                      if st["group_of_run"][k] == g for iid in run]
                 break
-            _, g, b_src, b_dst, p_src, p_dst = best
-            if len(p_src) > conf["place_points"]:
-                keep = rng.choice(len(p_src), int(conf["place_points"]), replace=False)
-                p_src, p_dst = [p_src[k] for k in keep], [p_dst[k] for k in keep]
-            # each kind of anchor on its own, the better fit to the wall kept: mixed, the points
-            # seen across a break (the ones the mapper got wrong there) pulled ref1's second run
-            # of demo seed 0 phantom B 40 % outside the lumen; a break alone placed ref2's
-            # second run of seed 0 phantom A at half the scale (fitness 0.59)
-            tries = []
-            for kind, a_src, a_dst in (("breaks", b_src, b_dst), ("shared_points", p_src, p_dst)):
-                if not a_src:
-                    continue
-                T, info = _place_group(wall, gpts[g], np.array(a_src), np.array(a_dst),
-                                       T_group[anchor], s_ref, conf, rng)
-                if T is None:
-                    continue
-                wall_score = info["median_distance_mm"] + conf["outside_weight_mm"] * info["outside_fraction"]
-                tries.append((wall_score, kind, T, info))
-            if tries:
-                _, kind, T, info = min(tries, key=lambda t: t[0])
-            else:                  # every hypothesis collapsed: the anchor's correction
-                kind, T, info = None, T_group[anchor].copy(), {"collapsed": True}
+            g = min(ready, key=lambda g: (tried[g][1], g))
+            (n_b, n_p), _, kind, T, info = tried[g]
             T_group[g] = T
-            report["placement"][int(g)] = {**info, "anchors": kind, "n_breaks": len(b_src),
-                                           "n_shared_points": len(p_src),
-                                           "wall_scores": {t[1]: round(t[0], 3) for t in tries},
+            report["placement"][int(g)] = {**info, "anchors": kind, "n_breaks": n_b,
+                                           "n_shared_points": n_p, "order": len(placed) - 1,
                                            "scale": similarity_parts(T)[0]}
             placed.add(g)
             pending.discard(g)
@@ -618,7 +633,10 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                 if j != k:
                     shared[j].append((iid, k))
     brk = [[] for _ in range(nseg)]             # (my image, other image, its segments)
+    gone = set(unplaced)
     for a, b in st["breaks"]:
+        if a in gone or b in gone:
+            continue
         for me, other in ((a, b), (b, a)):
             for j, _ in img_segs[me]:
                 brk[j].append((me, other))
@@ -680,7 +698,6 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
     for iid in st["spikes"] + unplaced:  # off the path (_structure), or unplaceable
         rec.deregister_frame(rec.images[iid].frame_id)   # (points left on one image go too)
     report["n_unplaced"] = len(unplaced)
-    gone = set(unplaced)
     for iid, lst in img_segs.items():
         if iid in gone:
             continue
