@@ -192,8 +192,7 @@ def _register_any_start(load, sfm_dir: str, mesh_ply: str, conf: dict, manual: d
 
 
 def _register_longest_run(rec, sfm_dir: str, mesh_ply: str, verts: np.ndarray, faces: np.ndarray,
-                          reg_conf: dict, keyframes: str, piecewise_conf: dict,
-                          why: str | None = None) -> tuple[dict, dict]:
+                          reg_conf: dict, keyframes: str, piecewise_conf: dict) -> tuple[dict, dict]:
     """The global similarity from the model's longest run alone -> (register_to_mesh's result,
     the piecewise options with every run a group of its own).
 
@@ -209,10 +208,9 @@ def _register_longest_run(rec, sfm_dir: str, mesh_ply: str, verts: np.ndarray, f
     try:
         result = register_to_mesh(sub, verts, faces, reg_conf)
     except RegistrationError as e:
-        raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: "
-                                + (f"{why}; " if why else "")
-                                + f"its longest run ({n_run} keyframes) alone: {e}") from None
-    result["global_from"] = {"longest_run_keyframes": n_run, "whole_model": why}
+        raise RegistrationError(f"{sfm_dir}: registration to {mesh_ply}: its longest run "
+                                f"({n_run} keyframes) alone: {e}") from None
+    result["global_from"] = {"longest_run_keyframes": n_run}
     return result, {**piecewise_conf, "runs_as_groups": True}
 
 
@@ -222,8 +220,8 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     """One model through the global similarity, the piecewise correction and the checks of
     :func:`register_main` -> (the model, moved into CT mm; the registration.json dict).
     ``sfm_dir`` only names the model in messages. ``start``: the global similarity from the
-    whole model ("model"; its longest run where the whole fits under none) or from its longest
-    run ("longest_run", :func:`_register_longest_run`; needs the piecewise correction)."""
+    whole model ("model") or from its longest run alone ("longest_run",
+    :func:`_register_longest_run`; needs the piecewise correction)."""
     import pycolmap
 
     from .refine import refine_piecewise
