@@ -14,8 +14,8 @@ already mapped into CT by a global similarity, piece by piece against the CT wal
    (the *anchor*) is re-registered to the mesh on its own points by
    :func:`calyxcheck.registration.register_to_mesh` (its global search, thresholds loosened:
    the acceptance is reported, not enforced) when the input fit is poor;
-3. **placement** of every other group, one at a time (groups with a break to a placed one
-   first): a calyx piece alone fits into the wrong calyx equally well, so it is placed by the
+3. **placement** of every other group, best first (each round every pending group is placed
+   from what is placed so far, and the best fit to the wall is committed): a calyx piece alone fits into the wrong calyx equally well, so it is placed by the
    temporal continuity across its breaks (the keyframes on both sides of a break are a few mm
    apart in reality), or by the 3D points it shares with placed groups (one place in
    reality), plus the wall: rotation hypotheses about the anchors × a few scales, each
@@ -72,11 +72,11 @@ DEFAULT_CONF = {
     "reregister_above_outside": 0.05,  # ... or a larger outside fraction
     "registration": {},             # overrides of registration.DEFAULT_CONF for that step
     "place_groups": True,           # place the other groups from their breaks + the wall
-    # each run a group of its own, placed from its breaks (register sets it where the global
-    # similarity came from the longest run alone: the other runs are off by the model's drift)
+    # each run a group of its own, placed from its breaks or shared points (register sets it
+    # where the global similarity came from the longest run alone)
     "runs_as_groups": False,
-    "place_min_shared_points": 20,
-    "min_run_keyframes": 30,        # with runs_as_groups: shorter runs are deregistered  # ... and from >= this many 3D points shared with placed ones
+    "place_min_shared_points": 20,  # groups are placed from >= this many shared 3D points
+    "min_run_keyframes": 30,        # with runs_as_groups: shorter runs are deregistered
     "place_scale_ratio": 1.2,       # placement scales: the anchor's correction ×/÷ this, and ×1
     "place_iterations": 10,         # anchored ICP iterations per cut-off and hypothesis
     "place_distances_mm": [8.0, 4.0, 2.0],  # coarse-to-fine cut-offs of the placement ICP
@@ -298,16 +298,12 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
 # ---------------------------------------------------------------------- anchored ICP
 def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.ndarray,
                   anchors_dst: np.ndarray, conf: dict, iterations: int,
-                  distances: list[float] | None = None,
-                  anchor_w: np.ndarray | None = None) -> np.ndarray | None:
-    """ICP of the points X (current CT coords) with anchors (break camera centres, shared 3D
-    points: where the correction must map them), from the correction T; ``anchor_w`` (n_a,)
-    their relative weights (None: equal); together they weigh ``jump_weight`` x the wall term.
+                  distances: list[float] | None = None) -> np.ndarray | None:
+    """ICP of the points X (current CT coords) with anchors (break camera centres, or shared 3D
+    points: where the correction must map them), from the correction T; together the anchors
+    weigh ``jump_weight`` x the wall term.
     None if the scale runs more than ``max_scale_change`` from the start (collapse)."""
     wa = float(conf["jump_weight"])
-    if len(anchors_src):
-        aw = np.ones(len(anchors_src)) if anchor_w is None else np.asarray(anchor_w, float)
-        aw = aw / aw.sum()
     s0 = similarity_parts(T)[0]
     cutoffs = [conf["max_distance_mm"]] if not distances else list(distances)
     for it in range(iterations * len(cutoffs)):
@@ -321,7 +317,7 @@ def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.nda
         if len(anchors_src):
             src.append(anchors_src)
             dst.append(anchors_dst)
-            ww.append(wa * max(w.sum(), 1.0) * aw)
+            ww.append(np.full(len(anchors_src), wa * max(w.sum(), 1.0) / len(anchors_src)))
         try:
             T_new = weighted_umeyama(np.concatenate(src), np.concatenate(dst), np.concatenate(ww))
         except ValueError:
@@ -335,16 +331,13 @@ def _anchored_icp(wall: _Wall, X: np.ndarray, T: np.ndarray, anchors_src: np.nda
 
 def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_dst: np.ndarray,
                  T_init: np.ndarray, s_ref: float, conf: dict,
-                 rng: np.random.Generator,
-                 anchor_w: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+                 rng: np.random.Generator) -> tuple[np.ndarray, dict]:
     """Best correction of one group from rotation hypotheses about its anchors (break camera
-    centres, shared 3D points; ``anchor_w`` their relative weights, None: equal)."""
+    centres, or shared 3D points)."""
     if len(X) > conf["place_points"]:
         X = X[rng.choice(len(X), int(conf["place_points"]), replace=False)]
-    aw = np.ones(len(anchors_src)) if anchor_w is None else np.asarray(anchor_w, float)
-    aw = aw / aw.sum()
-    c_src = aw @ anchors_src
-    c_dst = aw @ anchors_dst
+    c_src = anchors_src.mean(axis=0)
+    c_dst = anchors_dst.mean(axis=0)
     _, R0, _ = similarity_parts(T_init)
     rots = [np.eye(3)] + [G for G in Rotation.create_group("I").as_matrix()
                           if not np.allclose(G, np.eye(3))]
@@ -356,12 +349,13 @@ def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_ds
             R = G @ R0
             T = _sim(s, R, c_dst - s * R @ c_src)
             T = _anchored_icp(wall, X, T, anchors_src, anchors_dst, conf,
-                              int(conf["place_iterations"]), conf["place_distances_mm"], aw)
+                              int(conf["place_iterations"]), conf["place_distances_mm"])
             if T is None:
                 continue
             Y = apply_similarity(T, X)
             q = _quality(wall, Y, conf)
-            res = float(aw @ np.linalg.norm(apply_similarity(T, anchors_src) - anchors_dst, axis=1))
+            res = float(np.mean(np.linalg.norm(apply_similarity(T, anchors_src) - anchors_dst,
+                                               axis=1)))
             score = (q["median_distance_mm"] + conf["outside_weight_mm"] * q["outside_fraction"]
                      + conf["anchor_weight_mm"] * res)
             if best is None or score < best[0]:
@@ -370,7 +364,7 @@ def _place_group(wall: _Wall, X: np.ndarray, anchors_src: np.ndarray, anchors_ds
         return None, {"collapsed": True}
     # the winner, refined longer
     T = _anchored_icp(wall, X, best[1], anchors_src, anchors_dst, conf,
-                      3 * int(conf["place_iterations"]), anchor_w=aw)
+                      3 * int(conf["place_iterations"]))
     return (best[1] if T is None else T), best[2]
 
 
