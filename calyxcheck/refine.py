@@ -517,7 +517,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
 
     placed = {anchor}
     report["placement"] = {}
-    unplaced: list[int] = []        # images of small unconnected groups: deregistered
+    unplaced: list[int] = []        # images deregistered: short runs (runs_as_groups), small unconnected groups
     if conf["place_groups"]:
         # per good point: observations per group (a group's segments), for the shared-point anchors
         pt_groups = []
