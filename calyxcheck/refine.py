@@ -541,7 +541,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                     pending.discard(g)
                     T_group[g] = T_group[anchor].copy()
                     report["placement"][int(g)] = {"short_run_deregistered": len(run)}
-        tried: dict[int, tuple] = {}   # group -> (anchor counts, wall score, kind, T, info)
+        # group -> (anchors: counts and the placed groups they come from, wall score, kind, T, info)
+        tried: dict[int, tuple] = {}
         while pending:
             # every pending group placed from what is placed now (again only where its
             # anchors changed); the best fit to the wall is kept first. Placed in a fixed order
@@ -550,7 +551,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
             for g in sorted(pending):
                 if len(gpts.get(g, ())) < conf["min_points"]:
                     continue
-                b_src, b_dst = [], []
+                b_src, b_dst, b_from = [], [], set()
                 for a, b in st["breaks"]:
                     ga = st["group_of_run"][_run_index(st, a)]
                     gb = st["group_of_run"][_run_index(st, b)]
@@ -558,20 +559,24 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                         if me == g and other in placed:
                             b_src.append(centre[im_me])
                             b_dst.append(apply_similarity(T_group[other], centre[im_other][None])[0])
+                            b_from.add(other)
                 # 3D points this group and a placed one both observe: one place in reality,
                 # so the correction must map them where the placed group's does (ref2's runs
                 # have no break to ref1's; demo seed 0 phantom B)
-                p_src, p_dst = [], []
+                p_src, p_dst, p_from = [], [], set()
                 for x, gc in pt_groups:
                     if g in gc:
                         h = max((h for h in gc if h in placed), key=lambda h: gc[h], default=None)
                         if h is not None:
                             p_src.append(x)
                             p_dst.append(apply_similarity(T_group[h], x[None])[0])
+                            p_from.add(h)
                 if len(p_src) < conf["place_min_shared_points"]:
-                    p_src, p_dst = [], []
-                counts = (len(b_src), len(p_src))
-                if counts == (0, 0) or (g in tried and tried[g][0] == counts):
+                    p_src, p_dst, p_from = [], [], set()
+                # the same counts can come from other groups (a shared point goes to the placed
+                # group that observes it most, which a newly placed group can be): placed again
+                key = (len(b_src), len(p_src), frozenset(b_from), frozenset(p_from))
+                if key[:2] == (0, 0) or (g in tried and tried[g][0] == key):
                     continue
                 if len(p_src) > conf["place_points"]:
                     keep = rng.choice(len(p_src), int(conf["place_points"]), replace=False)
@@ -593,7 +598,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                     info = {**info, "wall_scores": {f[1]: round(f[0], 3) for f in fits}}
                 else:              # every hypothesis collapsed: the anchor's correction
                     score, kind, T, info = math.inf, None, T_group[anchor].copy(), {"collapsed": True}
-                tried[g] = (counts, score, kind, T, info)
+                tried[g] = (key, score, kind, T, info)
             ready = [g for g in pending if g in tried]
             if not ready:      # unconnected groups: the anchor's correction
                 for g in pending:
@@ -606,7 +611,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                                      if st["group_of_run"][k] == g for iid in run]
                 break
             g = min(ready, key=lambda g: (tried[g][1], g))
-            (n_b, n_p), _, kind, T, info = tried[g]
+            (n_b, n_p, _, _), _, kind, T, info = tried[g]
             T_group[g] = T
             report["placement"][int(g)] = {**info, "anchors": kind, "n_breaks": n_b,
                                            "n_shared_points": n_p, "order": len(placed) - 1,
