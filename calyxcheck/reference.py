@@ -46,7 +46,8 @@ def camera_centres(rec) -> dict[str, np.ndarray]:
 
 class TrustError(RegistrationError):
     """A registered model that its images or an EM track contradict, although it fits the CT
-    wall; another mapping of the same database may not have the fault."""
+    wall, or that the piecewise correction cannot bring onto the wall; another mapping of the
+    same database may not have the fault."""
 
 
 def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, conf: dict,
@@ -83,7 +84,10 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     own by the piecewise correction (``registration.json`` "global_from"), and judged by the
     same checks.
 
-    When one of those two checks still fails and ``remap`` is given (``database``, ``image_root``,
+    When one of those two checks still fails, or the corrected model misses the wall bounds
+    (``min_fitness``, ``max_outside_fraction``; also where the videos do not cover the
+    phantom, which new mappings cannot mend: they cost time before the same failure), and
+    ``remap`` is given (``database``, ``image_root``,
     ``summary``: the reconstruct rule's database, frames folder and reconstruction.json;
     ``num_threads``), the database is mapped again with the next mapper seed, up to
     ``conf['remap_attempts']`` times, and the first new model that passes is the one
@@ -266,7 +270,12 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
         result["outside_fraction_global"] = result.get("outside_fraction")
         result["outside_fraction"] = after["outside_fraction"]
         if after["fitness"] < checks["min_fitness"] or after["outside_fraction"] > checks["max_outside_fraction"]:
-            raise RegistrationError(
+            # a trust failure (a new mapping may help): demo seed 4 phantom B's first mapping
+            # fitted the wall at 0.909 under one similarity, but the mapper had shrunk parts of
+            # it (a scale collapse, 17 keyframes left out), refine found 434 breaks in it, and
+            # the correction ended at fitness 0.040; the next mapper seed gave a model 0.12 mm
+            # from the truth
+            raise TrustError(
                 f"{sfm_dir}: registration to {mesh_ply} is not trustworthy even after the "
                 f"piecewise correction: fitness {after['fitness']:.3f} (need >= "
                 f"{checks['min_fitness']}), {after['outside_fraction']:.3f} of points clearly "
