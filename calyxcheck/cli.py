@@ -48,6 +48,99 @@ def _calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pairs(items: list[str] | None, option: str) -> dict[str, str]:
+    """``VIDEO=PATH`` arguments -> {video: path}; a malformed one or a missing file is an error."""
+    out = {}
+    for item in items or []:
+        video, sep, path = item.partition("=")
+        if not sep or not video or not path:
+            raise ValueError(f"{option} {item!r}: expected VIDEO=PATH")
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{option} {item!r}: {path} does not exist")
+        out[video] = path
+    return out
+
+
+def _reference_file(ref: Path, name: str, stage: str) -> str:
+    path = ref / name
+    if not path.exists():
+        raise FileNotFoundError(f"{ref}: no {name} (run `calyxcheck {stage}` into this folder first)")
+    return str(path)
+
+
+def _mesh_file(path: str) -> str:
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"--mesh {path}: no such file (write it with `calyxcheck mesh`)")
+    return path
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
+    import json
+
+    from .reconstruction import main
+
+    dirs = [Path(d).resolve() for d in args.frames]
+    roots = sorted({str(d.parent) for d in dirs})
+    if len(roots) != 1:
+        raise ValueError("the frame folders must share one parent folder (the model's image names are "
+                         f"relative to it); got {', '.join(roots)}")
+    for d in dirs:
+        for name in ("frames.parquet", "mask.png", "images"):
+            if not (d / name).exists():
+                raise FileNotFoundError(f"{d}: no {name} (write it with `calyxcheck frames VIDEO --out {d}`)")
+    names = [d.name for d in dirs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"a frame folder is given twice: {' '.join(args.frames)}")
+    s = main(names, [str(d / "frames.parquet") for d in dirs], [str(d / "mask.png") for d in dirs],
+             [str(d / "images") for d in dirs], args.intrinsics, roots[0], args.out,
+             json.loads(args.conf) if args.conf else {}, threads=args.threads)
+    print(f"{s['n_registered']}/{s['n_keyframes']} keyframes registered ({s['n_points']} points, "
+          f"{s['reprojection_px']:.2f} px) -> {args.out}")
+    return 0
+
+
+def _register(args: argparse.Namespace) -> int:
+    import json
+
+    import yaml
+
+    from .reference import register_main
+
+    ref, mesh, em = Path(args.reference), _mesh_file(args.mesh), _pairs(args.em, "--em")
+    out = Path(args.out) if args.out else ref
+    manual = yaml.safe_load(Path(args.manual).read_text()) if args.manual else None
+    remap = None
+    if args.frames:
+        remap = {"database": _reference_file(ref, "database.db", "reconstruct"),
+                 "summary": _reference_file(ref, "reconstruction.json", "reconstruct"),
+                 "image_root": args.frames, "num_threads": args.threads}
+    r = register_main(_reference_file(ref, "sfm", "reconstruct"), mesh, str(out / "registration.json"),
+                      str(out / "sfm_ct"), json.loads(args.conf) if args.conf else {}, manual=manual,
+                      keyframes=_reference_file(ref, "keyframes.parquet", "reconstruct"),
+                      em_tracks=em, remap=remap)
+    print(f"scale {r['scale']:.4f}, fitness {r['fitness']:.3f}, RMSE {r['inlier_rmse_mm']:.3f} mm "
+          f"({r['method']}) -> {out}/registration.json, {out}/sfm_ct")
+    return 0
+
+
+def _accuracy(args: argparse.Namespace) -> int:
+    from .reference import accuracy_main
+
+    ref, mesh = Path(args.reference), _mesh_file(args.mesh)
+    em, gt = _pairs(args.em, "--em"), _pairs(args.gt, "--gt")
+    registered = Path(args.registered) if args.registered else ref
+    out = args.out or str(registered / "accuracy.json")
+    a = accuracy_main(_reference_file(registered, "sfm_ct", "register"), mesh,
+                      _reference_file(ref, "reconstruction.json", "reconstruct"),
+                      _reference_file(ref, "keyframes.parquet", "reconstruct"), out,
+                      em_tracks=em, gt_poses=gt,
+                      registration_json=_reference_file(registered, "registration.json", "register"))
+    shown = ("registered_fraction", "chamfer_mean_mm", "hausdorff99_mm", "coverage_1mm", "reprojection_px",
+             "em_pose_error_mean_mm", "gt_pose_error_mean_mm")
+    print(", ".join(f"{k} {a[k]:.3f}" for k in shown if k in a) + f" -> {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="calyxcheck", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -83,6 +176,41 @@ def build_parser() -> argparse.ArgumentParser:
         stage = sub.add_parser(name, help=help_text)
         module.add_arguments(stage)
         stage.set_defaults(func=module.run)
+
+    r = sub.add_parser("reconstruct", help="reference videos' frames -> COLMAP model (stage 1)")
+    r.add_argument("frames", nargs="+", help="frame folder of each reference video of the phantom "
+                   "(`calyxcheck frames` output; the folder name is the video id; one parent folder)")
+    r.add_argument("--intrinsics", required=True, help="intrinsics JSON of the scope (`calyxcheck calibrate`)")
+    r.add_argument("--out", required=True, help="reference folder to write (sfm/, database.db, keyframes.parquet, "
+                   "reconstruction.json)")
+    r.add_argument("--conf", default=None, help="JSON object of reconstruct settings (config.yaml's reconstruct)")
+    r.add_argument("--threads", type=int, default=2)
+    r.set_defaults(func=_reconstruct)
+
+    g = sub.add_parser("register", help="SfM model -> CT mesh similarity, piecewise correction, trust checks")
+    g.add_argument("reference", help="reference folder written by `calyxcheck reconstruct`")
+    g.add_argument("--mesh", required=True, help="ct_mesh.ply of the phantom (`calyxcheck mesh`)")
+    g.add_argument("--em", action="append", metavar="VIDEO=TRACK",
+                   help="EM track of an EM-tracked reference video (repeat per video): the EM check")
+    g.add_argument("--manual", default=None,
+                   help="YAML/JSON manual initial transform: {matrix: 4x4} or {landmarks: {sfm: [[x,y,z],...], "
+                        "ct: [...]}} (>= 3 pairs); overrides the automatic initialisation")
+    g.add_argument("--frames", default=None, help="the frame folders' parent: allows a new mapping of the "
+                   "database when a check refuses the model (register.remap_attempts)")
+    g.add_argument("--out", default=None, help="folder for registration.json and sfm_ct/ (default: REFERENCE)")
+    g.add_argument("--conf", default=None, help="JSON object of register settings (config.yaml's register)")
+    g.add_argument("--threads", type=int, default=2, help="threads of a new mapping")
+    g.set_defaults(func=_register)
+
+    a = sub.add_parser("accuracy", help="registered reference model -> accuracy.json")
+    a.add_argument("reference", help="reference folder after `calyxcheck register`")
+    a.add_argument("--mesh", required=True, help="ct_mesh.ply of the phantom")
+    a.add_argument("--em", action="append", metavar="VIDEO=TRACK", help="EM track of a reference video (repeat)")
+    a.add_argument("--gt", action="append", metavar="VIDEO=POSES", help="ground-truth poses parquet (synthetic)")
+    a.add_argument("--registered", default=None,
+                   help="folder of registration.json and sfm_ct/ (register's --out; default: REFERENCE)")
+    a.add_argument("--out", default=None, help="accuracy JSON to write (default: REGISTERED/accuracy.json)")
+    a.set_defaults(func=_accuracy)
 
     c = sub.add_parser("calibrate", help="ChArUco images -> intrinsics.json")
     c.add_argument("images", help="folder of calibration images")

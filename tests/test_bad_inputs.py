@@ -13,7 +13,9 @@ issue); this file holds the gaps:
   ``max_outside_fraction`` trust checks, with planted inputs instead of a real SfM;
 - sample-sheet ids with shell metacharacters, a query whose phantom has no reference, a
   config ``annotations`` file that does not exist;
-- config values outside the schema.
+- config values outside the schema;
+- the stage-1 subcommands (``calyxcheck reconstruct | register | accuracy``) given a folder or
+  file that is not there.
 
 Cases marked ``xfail(strict=True)`` are open findings: the test states the behaviour the
 pipeline should have, and the reason says what it does now.
@@ -504,3 +506,43 @@ def test_unknown_localize_feature_type_is_rejected_by_the_schema(tmp_path):
     rc, text = dry_run(tmp_path)
     assert rc != 0, text
     assert "'orb' is not one of ['sift', 'aliked']" in text, text
+
+
+# ============================================================================ 8. stage-1 command line
+def _cli(argv: list[str], capsys) -> tuple[int, str]:
+    from calyxcheck.cli import main
+
+    rc = main(argv)
+    return rc, capsys.readouterr().err
+
+
+def test_reconstruct_command_names_a_frame_folder_without_its_table(tmp_path, capsys):
+    (tmp_path / "frames" / "v1" / "images").mkdir(parents=True)
+    (tmp_path / "frames" / "v1" / "mask.png").write_bytes(b"")
+    rc, err = _cli(["reconstruct", str(tmp_path / "frames" / "v1"), "--intrinsics", str(tmp_path / "k.json"),
+                    "--out", str(tmp_path / "ref")], capsys)
+    assert rc == 2
+    assert err.count("\n") == 1, err
+    assert f"{tmp_path / 'frames' / 'v1'}: no frames.parquet (write it with `calyxcheck frames" in err, err
+    assert not (tmp_path / "ref").exists()
+
+
+def test_reconstruct_command_wants_the_frame_folders_under_one_parent(tmp_path, capsys):
+    rc, err = _cli(["reconstruct", str(tmp_path / "a" / "v1"), str(tmp_path / "b" / "v2"),
+                    "--intrinsics", str(tmp_path / "k.json"), "--out", str(tmp_path / "ref")], capsys)
+    assert rc == 2
+    assert "must share one parent folder" in err and str(tmp_path / "a") in err and str(tmp_path / "b") in err, err
+
+
+def test_register_and_accuracy_commands_name_what_is_missing(tmp_path, capsys):
+    mesh = tmp_path / "ct_mesh.ply"
+    trimesh.creation.icosphere(subdivisions=1, radius=5.0).export(mesh)
+    (tmp_path / "ref").mkdir()
+    rc, err = _cli(["register", str(tmp_path / "ref"), "--mesh", str(mesh)], capsys)
+    assert rc == 2 and f"{tmp_path / 'ref'}: no sfm (run `calyxcheck reconstruct` into this folder first)" in err, err
+    rc, err = _cli(["register", str(tmp_path / "ref"), "--mesh", str(tmp_path / "no.ply")], capsys)
+    assert rc == 2 and f"--mesh {tmp_path / 'no.ply'}: no such file" in err, err
+    rc, err = _cli(["accuracy", str(tmp_path / "ref"), "--mesh", str(mesh), "--em", "phantom-A_ref1"], capsys)
+    assert rc == 2 and "--em 'phantom-A_ref1': expected VIDEO=PATH" in err, err
+    rc, err = _cli(["accuracy", str(tmp_path / "ref"), "--mesh", str(mesh)], capsys)
+    assert rc == 2 and f"{tmp_path / 'ref'}: no sfm_ct (run `calyxcheck register` into this folder first)" in err, err

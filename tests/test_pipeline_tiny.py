@@ -141,6 +141,30 @@ def test_a_model_its_images_contradict_is_mapped_again(run, tmp_path):
     assert acc["registered_fraction"] >= 0.9 and acc["gt_pose_error_mean_mm"] <= 1.0, acc
 
 
+def test_register_and_accuracy_commands_reproduce_the_workflow(run, tmp_path):
+    """``calyxcheck register`` and ``calyxcheck accuracy`` on the run's reference folder, with
+    the same EM track and ground truth as the rules: the same registration, and the same
+    accuracy within 0.05 mm (the model, mesh and checks are the rules'; only the wiring is new)."""
+    ref = run / "reference" / "phantom-A"
+    data = run.parent / "data"
+    em = f"phantom-A_ref1={data / 'em' / 'phantom-A_ref1.tsv'}"
+    gt = [f"--gt={v}={data / 'ground_truth' / 'poses' / f'{v}.parquet'}" for v in ("phantom-A_ref1", "phantom-A_ref2")]
+    cli = [str(Path(sys.executable).parent / "calyxcheck")]
+    out = tmp_path / "registered"
+    for argv in (["register", str(ref), "--mesh", str(ref / "ct_mesh.ply"), "--em", em, "--out", str(out)],
+                 ["accuracy", str(ref), "--mesh", str(ref / "ct_mesh.ply"), "--em", em, *gt,
+                  "--registered", str(out)]):
+        proc = subprocess.run(cli + argv, capture_output=True, text=True, timeout=900, check=False)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    mine, theirs = _json(out / "registration.json"), _json(ref / "registration.json")
+    assert mine["method"] == theirs["method"], (mine["method"], theirs["method"])
+    assert abs(mine["scale"] / theirs["scale"] - 1) <= 0.01, (mine["scale"], theirs["scale"])
+    a, b = _json(out / "accuracy.json"), _json(ref / "accuracy.json")
+    for key in ("chamfer_mean_mm", "gt_pose_error_mean_mm", "em_pose_error_mean_mm"):
+        assert abs(a[key] - b[key]) <= 0.05, (key, a[key], b[key])
+    assert a["registered_fraction"] == pytest.approx(b["registered_fraction"], abs=0.01), (a, b)
+
+
 def test_expert_query_is_localized_against_ground_truth(run):
     ev = _json(run / "evaluation" / "phantom-A_expert.json")
     gt = ev["ground_truth"]
