@@ -16,7 +16,8 @@ def _synth(args: argparse.Namespace) -> int:
     from .synth.cohort import synthesize
 
     cfg = synthesize(args.out, preset=args.preset, seed=args.seed, results=args.results,
-                     workers=args.workers, max_frames=args.max_frames, texture=args.texture)
+                     workers=args.workers, max_frames=args.max_frames, texture=args.texture,
+                     phantoms=args.phantoms, trainees=args.trainees)
     print(f"cohort ready: snakemake --cores 2 --configfile {cfg}")
     return 0
 
@@ -155,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-frames", type=int, default=None, help="cap each video (quick looks, tests)")
     s.add_argument("--texture", choices=["realistic", "dense"], default=None,
                    help="wall texture (default: the preset's, realistic)")
+    s.add_argument("--phantoms", type=int, default=None, help="number of phantoms (default: the preset's)")
+    s.add_argument("--trainees", type=int, default=None, help="trainees per phantom (default: the preset's)")
     s.set_defaults(func=_synth)
 
     f = sub.add_parser("frames", help="stride-sample a video, detect the field stop, score sharpness")

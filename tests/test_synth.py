@@ -346,6 +346,20 @@ def test_calibration_images_recover_the_lens(cohort):
     assert report["n_views_used"] >= 0.8 * report["n_images"]
 
 
+def test_fewer_trainees_keep_the_same_phantom_and_reference_videos(cohort, tmp_path):
+    """``trainees=0`` (the stage-1 benchmark's cohort): no trainee rows, and the phantom, the
+    reference and expert videos' true poses are those of the whole preset's cohort."""
+    synthesize(tmp_path, preset="tiny", seed=123, max_frames=40, workers=1, trainees=0)
+    videos = _read_tsv(tmp_path / "videos.tsv")
+    assert [v["video_id"] for v in videos] == ["phantom-A_ref1", "phantom-A_ref2", "phantom-A_expert"]
+    for v in videos:
+        name = f"ground_truth/poses/{v['video_id']}.parquet"
+        assert pq.read_table(tmp_path / name).equals(pq.read_table(cohort / name)), name
+    assert (tmp_path / "ct" / "phantom-A.nii.gz").read_bytes() == (cohort / "ct" / "phantom-A.nii.gz").read_bytes()
+    with pytest.raises(ValueError, match="phantoms must be 1-26"):
+        synthesize(tmp_path / "bad", preset="tiny", phantoms=0)
+
+
 def test_same_seed_same_bytes(cohort, tmp_path):
     synthesize(tmp_path, preset="tiny", seed=123, max_frames=40, workers=1)
 

@@ -144,7 +144,8 @@ def plan_videos(preset: Preset, phantom_ids: list[str], rng: np.random.Generator
 # ---------------------------------------------------------------------- main entry
 def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: str | Path | None = None,
                workers: int | None = None, max_frames: int | None = None,
-               texture: str | None = None) -> Path:
+               texture: str | None = None, phantoms: int | None = None,
+               trainees: int | None = None) -> Path:
     """Generate a whole cohort into ``out`` and return the path of its ``config.yaml``.
 
     Parameters
@@ -156,6 +157,9 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     workers : render processes (default: all cores).
     max_frames : cap each video at this many frames (quick looks and tests).
     texture : override the preset's wall texture (``realistic`` | ``dense``).
+    phantoms, trainees : override the preset's counts (e.g. one ``paper`` phantom with no
+        trainees for the stage-1 benchmark). The first phantoms and their reference and
+        expert videos are the same as in the whole preset's cohort of that seed.
     """
     import cv2  # before anything that may load pycolmap (see environment-notes.md)
 
@@ -166,6 +170,12 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     pr = PRESETS[preset]
     if texture is not None:
         pr = replace(pr, texture=texture)
+    if phantoms is not None or trainees is not None:
+        n_p = pr.n_phantoms if phantoms is None else int(phantoms)
+        n_t = pr.n_trainees if trainees is None else int(trainees)
+        if not 1 <= n_p <= 26 or n_t < 0:
+            raise ValueError(f"phantoms must be 1-26 and trainees >= 0, not {n_p} and {n_t}")
+        pr = replace(pr, n_phantoms=n_p, n_trainees=n_t, missing_recordings=min(pr.missing_recordings, n_p * n_t))
     out = Path(out).resolve()
     results = Path(results).resolve() if results else out / "results"
     for sub in ("videos", "em", "ct", "calibration", "ground_truth/poses", "ground_truth/meshes"):
