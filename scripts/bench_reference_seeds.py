@@ -9,7 +9,7 @@ one video hides in a small mean). Prints one line per phantom and the counts (ri
 which a lab sees; accepted although wrong, which it does not; seeds with every phantom right,
 the issue's measure); with ``--json`` also writes the rows.
 
-    .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo]
+    .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo] [--trainees 0]
 
 A seed's folders are kept (``OUT/seed-N/data``, ``OUT/seed-N/results``) and a finished seed is
 not recomputed, so the script can be stopped and restarted. The demo preset takes ~40 min per
@@ -37,13 +37,16 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
-def run_seed(out: Path, seed: int, preset: str, cores: int) -> list[dict]:
-    """Stage 1 of one synthetic cohort; one dict per phantom (its accuracy.json + timing)."""
+def run_seed(out: Path, seed: int, preset: str, cores: int, trainees: int | None = None) -> list[dict]:
+    """Stage 1 of one synthetic cohort; one dict per phantom (its accuracy.json + timing).
+    ``trainees``: trainee videos per phantom (None: the preset's; stage 1 needs none, and the
+    phantoms and reference videos are the same whatever the count)."""
     root = out / f"seed-{seed}"
     data, results = root / "data", root / "results"
     if not (data / "config.yaml").is_file():
+        extra = [] if trainees is None else ["--trainees", str(trainees)]
         subprocess.run([str(BIN / "calyxcheck"), "synth", "--preset", preset, "--seed", str(seed),
-                        "--out", str(data), "--results", str(results)], check=True)
+                        "--out", str(data), "--results", str(results), *extra], check=True)
     t0 = time.perf_counter()
     proc = subprocess.run([str(BIN / "snakemake"), "reference", "--snakefile",
                            str(REPO / "Snakefile"), "-d", str(root / "work"), "--cores", str(cores),
@@ -71,6 +74,9 @@ def main() -> int:
     ap.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 1,4,7")
     ap.add_argument("--preset", default="demo", choices=["tiny", "demo", "paper"])
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--trainees", type=int, default=None,
+                    help="trainee videos per phantom in a new cohort (default: the preset's); "
+                         "0 renders only what stage 1 reads, ~1/3 of the demo preset's frames")
     ap.add_argument("--max-error-mm", type=float, default=2.0)
     ap.add_argument("--max-far-fraction", type=float, default=0.02,
                     help="and at most this share of the cameras more than 3 mm off (the EM "
@@ -82,7 +88,7 @@ def main() -> int:
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
           f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'wall s':>7}  result")
     for seed in _seeds(args.seeds):
-        for r in run_seed(args.out, seed, args.preset, args.cores):
+        for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees):
             rows.append(r)
             if "error" in r:
                 print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} {'':>8} {'':>8} "
