@@ -76,7 +76,7 @@ def main() -> int:
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--trainees", type=int, default=None,
                     help="trainee videos per phantom in a new cohort (default: the preset's); "
-                         "0 renders only what stage 1 reads, ~1/3 of the demo preset's frames")
+                         "0 renders only what stage 1 reads (demo seed 5: 7255 of 10 978 frames)")
     ap.add_argument("--max-error-mm", type=float, default=2.0)
     ap.add_argument("--max-far-fraction", type=float, default=0.02,
                     help="and at most this share of the cameras more than 3 mm off (the EM "
