@@ -13,7 +13,7 @@ the issue's measure); with ``--json`` also writes the rows.
 
 A seed's folders are kept (``OUT/seed-N/data``, ``OUT/seed-N/results``) and a finished seed is
 not recomputed, so the script can be stopped and restarted. The demo preset takes ~40 min per
-seed on two cores, the tiny preset ~15 min.
+seed on two cores (~27 min with ``--trainees 0``: 5-6 min to render, 22-25 min of stage 1), the tiny preset ~15 min.
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ def main() -> int:
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--trainees", type=int, default=None,
                     help="trainee videos per phantom in a new cohort (default: the preset's); "
-                         "0 renders only what stage 1 reads (demo seed 5: 7255 of 10 978 frames)")
+                         "0 renders no trainee video, which stage 1 does not read (demo seed 5: "
+                         "7255 of 10 978 frames)")
     ap.add_argument("--max-error-mm", type=float, default=2.0)
     ap.add_argument("--max-far-fraction", type=float, default=0.02,
                     help="and at most this share of the cameras more than 3 mm off (the EM "
