@@ -296,3 +296,21 @@ def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
     mapping = summary["mapping"]
     assert mapping["seeds"] == [0, 1] and mapping["seed"] in (0, 1), mapping
     assert summary["n_registered"] == max(mapping["n_registered"]) <= 0.6 * summary["n_keyframes"], summary
+
+
+def test_vocabulary_seeding_is_scipys_kmeans_pp_pick_for_pick():
+    """The incremental k-means++ seeding gives SciPy's ``kmeans2(minit="++")`` result exactly
+    (the reference models must not change with the faster trainer), on clustered data and on
+    data with duplicate rows."""
+    from scipy.cluster.vq import kmeans2
+
+    from calyxcheck.retrieval import kmeans_pp
+
+    rng = np.random.default_rng(3)
+    blobs = rng.standard_normal((12, 16)) * 5
+    x = blobs[rng.integers(12, size=3000)] + rng.standard_normal((3000, 16))
+    x[:200] = x[0]                                      # ties in the distances
+    for seed in (0, 5, 123456):
+        ours, _ = kmeans2(x, kmeans_pp(x, 24, seed), minit="matrix", iter=3)
+        scipy_, _ = kmeans2(x, 24, minit="++", seed=seed, iter=3)
+        np.testing.assert_array_equal(ours, scipy_)
