@@ -12,6 +12,15 @@ Order-invariant SfM over the frames of all reference videos of one phantom, as i
 4. matches and their essential-matrix inliers (OpenCV USAC) written into a COLMAP database;
 5. incremental (or global) mapping with the calibrated intrinsics held fixed; the largest model
    is kept.
+
+With ``mapping_stride`` n > 1 only some keyframes are mapped: a keyframe is mapped when the
+median image motion of its matches to the last mapped keyframe of its video reaches
+``mapping_min_flow_px``, or n keyframes after the last mapped one. The sequential and
+retrieval pairs are formed among the mapped keyframes; each other keyframe is paired with the
+``localize_neighbours`` mapped keyframes before and after it in its video and, once the model
+is built, registered into it by PnP on the model's points (:func:`localize_unmapped`), without
+bundle adjustment. Mapping cost grows faster than the number of images, so this is the lever
+for long, slow reference videos, where nearly every frame is a keyframe.
 """
 
 from __future__ import annotations
@@ -56,6 +65,12 @@ DEFAULT_CONF = {
     "min_sharpness_rel": 0.35,      # drop frames sharper than this share of the video's median only
     "sequential_overlap": 6,        # pairs with the next n keyframes of the same video
     "retrieval_k": 12,              # plus the n most similar keyframes of any reference video
+    # map a keyframe when the median motion since the last mapped one reaches
+    # mapping_min_flow_px, or n keyframes after it; the others are registered into the model by
+    # PnP afterwards (1: map them all)
+    "mapping_stride": 1,
+    "mapping_min_flow_px": 30.0,
+    "localize_neighbours": 2,       # an unmapped keyframe's pairs: this many mapped ones each side
     "vocabulary_size": 64,
     # NetVLAD checkpoint (calyxcheck.netvlad) for the retrieval pairs instead of VLAD; None: VLAD.
     # Its descriptors are stored in keyframes.parquet (global_descriptor) for localization.
@@ -113,6 +128,7 @@ class Keyframe(NamedTuple):
     frame: int                               # source frame index
     features: Features
     global_descriptor: np.ndarray | None     # (D,) float32 NetVLAD descriptor, or None
+    mapped: bool = True                      # mapped (else registered by PnP afterwards)
 
 
 @dataclass
@@ -129,6 +145,9 @@ def make_conf(conf: dict | None) -> dict:
     out = merge_conf(DEFAULT_CONF, conf, "reconstruct")
     if out["mapper"] not in ("incremental", "global"):
         raise ValueError(f"reconstruct.mapper must be 'incremental' or 'global', not {out['mapper']!r}")
+    for key in ("mapping_stride", "localize_neighbours"):
+        if int(out[key]) < 1:
+            raise ValueError(f"reconstruct.{key} must be >= 1, not {out[key]!r}")
     return out
 
 
@@ -160,6 +179,9 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict,
     out: list[Keyframe] = []
     last: Features | None = None
     since = 0
+    stride = int(conf.get("mapping_stride", 1))
+    last_mapped: Features | None = None
+    since_mapped = 0              # keyframes since the last mapped one
     rel = Path(fs.image_dir).parent.name + "/" + Path(fs.image_dir).name
 
     def read_and_extract(item) -> tuple[np.ndarray, Features] | None:
@@ -190,10 +212,17 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict,
                     keep = float(np.median(flow)) >= conf["min_flow_px"]
             if keep:
                 g = None if describe is None else np.asarray(describe(grey, mask), np.float32)
-                out.append(Keyframe(f"{rel}/{name}", int(frame), f, g))
+                mapped = True
+                if stride > 1 and last_mapped is not None and since_mapped + 1 < stride:
+                    m = match(last_mapped.descriptors, f.descriptors)
+                    if len(m) >= 30:
+                        flow = np.linalg.norm(last_mapped.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
+                        mapped = float(np.median(flow)) >= conf["mapping_min_flow_px"]
+                out.append(Keyframe(f"{rel}/{name}", int(frame), f, g, mapped))
                 last, since = f, 0
-    log.info("%s: %d keyframes of %d frames (median %d features)", fs.video_id, len(out), len(frames),
-             int(np.median([len(k.features) for k in out])) if out else 0)
+                last_mapped, since_mapped = (f, 0) if mapped else (last_mapped, since_mapped + 1)
+    log.info("%s: %d keyframes of %d frames, %d to map (median %d features)", fs.video_id, len(out),
+             len(frames), sum(k.mapped for k in out), int(np.median([len(k.features) for k in out])) if out else 0)
     return out
 
 
@@ -216,6 +245,34 @@ def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[in
         for i, row in enumerate(top_k(vlad, vlad, conf["retrieval_k"], exclude=near)):
             for j in row:
                 pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)
+
+
+def mapped_names(keyframes_parquet: Path) -> list[str] | None:
+    """The names of the keyframes that ``reconstruct`` mapped (``keyframes.parquet`` column
+    ``mapped``), or None where it mapped them all (or the file predates that column, or is
+    missing)."""
+    path = Path(keyframes_parquet)
+    if not path.is_file() or "mapped" not in pq.read_schema(path).names:
+        return None
+    tab = pq.read_table(path, columns=["name", "mapped"]).to_pydict()
+    if all(tab["mapped"]):
+        return None
+    return [n for n, m in zip(tab["name"], tab["mapped"]) if m]
+
+
+def localization_pairs(videos: list[str], mapped: np.ndarray, neighbours: int) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of each unmapped keyframe with the ``neighbours`` nearest mapped
+    keyframes before it and after it in its video (indices into the keyframes)."""
+    vid = np.asarray(videos)
+    pairs = set()
+    for v in dict.fromkeys(videos):
+        idx = np.flatnonzero(vid == v)
+        anchors = idx[mapped[idx]]
+        for i in idx[~mapped[idx]]:
+            k = int(np.searchsorted(anchors, i))
+            for j in anchors[max(0, k - neighbours):k + neighbours]:
+                pairs.add((min(int(i), int(j)), max(int(i), int(j))))
     return sorted(pairs)
 
 
@@ -285,60 +342,52 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         vlad = np.stack([vocab.vlad(k.features.descriptors) for k in keyframes])
     else:
         vlad = np.stack([k.global_descriptor for k in keyframes])
-    pairs = make_pairs(videos, conf, vlad)
     timings["retrieval_s"] = time.perf_counter() - t + netvlad_s
-    log.info("%d keyframes, %d pairs", len(keyframes), len(pairs))
-
-    # database: one camera with the calibrated OPENCV parameters, one image per keyframe
-    t = time.perf_counter()
-    db_path = out_dir / "database.db"
-    db_path.unlink(missing_ok=True)
-    pycolmap.Database.open(db_path).close()  # import_images wants an existing database
     names = [k.name for k in keyframes]
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "OPENCV"
-    reader.camera_params = ",".join(f"{p:.10g}" for p in camera.to_colmap_params())
-    pycolmap.import_images(db_path, frames_root, pycolmap.CameraMode.SINGLE, names, reader)
-    db = pycolmap.Database.open(db_path)
-    ids = {img.name: img.image_id for img in db.read_all_images()}
-    missing = [n for n in names if n not in ids]
-    if missing:
-        raise ReconstructionError(f"COLMAP did not import {len(missing)} images, e.g. {missing[0]}")
-    for name, _, f, _ in keyframes:
-        kp = np.concatenate([f.keypoints + 0.5, f.scales[:, None], np.zeros((len(f), 1), np.float32)],
-                            axis=1).astype(np.float32)
-        db.write_keypoints(ids[name], kp)
-        db.write_descriptors(ids[name], pycolmap.FeatureDescriptors(
-            colmap_descriptor_type(ftype), encode_descriptors(f.descriptors, ftype)))
-    n_verified = 0
-    pair_results = match_pairs([k.features for k in keyframes], pairs, make_matcher(extractor.conf),
-                               camera, conf, workers=workers)
-    for k, ((i, j), (m, geometry)) in enumerate(zip(pairs, pair_results)):
-        if len(m) >= conf["min_matches"]:
-            id1, id2 = ids[names[i]], ids[names[j]]
-            db.write_matches(id1, id2, m.astype(np.uint32))
-            inl, E, R_rel, t_rel = geometry
-            if inl.sum() >= conf["min_inliers"]:
-                db.write_two_view_geometry(id1, id2, pycolmap.TwoViewGeometry(
-                    config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
-                    cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(R_rel), t_rel),
-                    inlier_matches=m[inl].astype(np.uint32)))
-                n_verified += 1
-        if (k + 1) % max(1, len(pairs) // 10) == 0:
-            log.info("matched and verified %d/%d pairs (%d verified)", k + 1, len(pairs), n_verified)
-    db.close()
-    timings["matching_s"] = time.perf_counter() - t
+    mapped = np.array([k.mapped for k in keyframes], bool)
+    timings.update(matching_s=0.0, mapping_s=0.0)
+    strided_first = None
+    while True:
+        t = time.perf_counter()
+        sub = np.flatnonzero(mapped)
+        pairs = [(int(sub[i]), int(sub[j])) for i, j in make_pairs([videos[k] for k in sub], conf, vlad[sub])]
+        pairs = sorted(set(pairs) | set(localization_pairs(videos, mapped, int(conf["localize_neighbours"]))))
+        timings["retrieval_s"] += time.perf_counter() - t
+        log.info("%d keyframes (%d to map), %d pairs", len(keyframes), int(mapped.sum()), len(pairs))
 
-    t = time.perf_counter()
-    tmp = out_dir / "sfm_models"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    best, n_models, collapse, mapping = _map_complete(db_path, frames_root, tmp, conf, len(keyframes))
+        t = time.perf_counter()
+        db_path = out_dir / "database.db"
+        ids, n_verified = _write_database(db_path, keyframes, pairs, camera, frames_root, ftype,
+                                          make_matcher(extractor.conf), conf, workers)
+        timings["matching_s"] += time.perf_counter() - t
+
+        t = time.perf_counter()
+        tmp = out_dir / "sfm_models"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        to_map = None if mapped.all() else [n for n, m in zip(names, mapped) if m]
+        # a strided mapping is not mapped again with the next seed: the fallback below follows
+        best, n_models, collapse, mapping = _map_complete(
+            db_path, frames_root, tmp, conf if to_map is None else dict(conf, incomplete_remap_attempts=0),
+            len(keyframes), to_map)
+        timings["mapping_s"] += time.perf_counter() - t
+        n_reg = 0 if best is None else int(best.num_reg_images())
+        if to_map is None or n_reg >= conf["incomplete_below_fraction"] * len(keyframes):
+            break
+        # the mapped keyframes did not hold together (fast views, short tracks): the default
+        # path, every keyframe mapped, on a database of its own pairs
+        log.warning("the strided mapping (%d of %d keyframes mapped, reconstruct.mapping_stride) "
+                    "holds %d keyframes (< %.0f %%, reconstruct.incomplete_below_fraction): "
+                    "matching and mapping again with every keyframe mapped", int(mapped.sum()),
+                    len(keyframes), n_reg, 100 * conf["incomplete_below_fraction"])
+        strided_first = {"n_mapped_keyframes": int(mapped.sum()), "n_registered": n_reg,
+                         "n_pairs": len(pairs), "mapping": mapping,
+                         "timings_s": {k: round(v, 2) for k, v in timings.items()}}
+        mapped[:] = True
     if best is None:
         raise ReconstructionError(f"{out_dir}: COLMAP reconstructed no model from "
                                   f"{len(keyframes)} keyframes of {', '.join(dict.fromkeys(videos))} "
                                   f"({n_verified} verified pairs)")
-    timings["mapping_s"] = time.perf_counter() - t
     sfm_dir = out_dir / "sfm"
     shutil.rmtree(sfm_dir, ignore_errors=True)
     sfm_dir.mkdir()
@@ -353,6 +402,7 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "image_id": [int(ids[n]) for n in names],
         "n_features": [len(k.features) for k in keyframes],
         "registered": [n in registered for n in names],
+        "mapped": mapped.tolist(),
     }
     if describe is not None:            # the file is unchanged without NetVLAD
         columns["global_descriptor"] = _list_column(vlad)
@@ -365,6 +415,9 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "n_pairs": len(pairs),
         "n_verified_pairs": n_verified,
         "n_models": n_models,
+        "n_mapped_keyframes": int(mapped.sum()),
+        # a strided mapping that did not hold together, before every keyframe was mapped
+        **({} if strided_first is None else {"strided_first": strided_first}),
         "n_registered": len(registered),
         "registered_fraction": frac,
         "n_points": int(best.num_points3D()),
@@ -394,6 +447,53 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
             f"(minimum {100 * conf['min_registered_fraction']:.0f} %); the reference videos may be too "
             f"blurred or too fast, or need more pairs (reconstruct.retrieval_k)")
     return summary
+
+
+def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[int, int]],
+                    camera: Camera, frames_root: Path, ftype: str, matcher, conf: dict,
+                    workers: int) -> tuple[dict[str, int], int]:
+    """A fresh COLMAP database at ``db_path``: one camera with the calibrated OPENCV
+    parameters, one image per keyframe with its keypoints and descriptors, and for each pair
+    (indices into ``keyframes``) its matches and, where verified, its two-view geometry.
+    Returns (image id per keyframe name, number of verified pairs)."""
+    import pycolmap
+
+    db_path.unlink(missing_ok=True)
+    pycolmap.Database.open(db_path).close()  # import_images wants an existing database
+    names = [k.name for k in keyframes]
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "OPENCV"
+    reader.camera_params = ",".join(f"{p:.10g}" for p in camera.to_colmap_params())
+    pycolmap.import_images(db_path, frames_root, pycolmap.CameraMode.SINGLE, names, reader)
+    db = pycolmap.Database.open(db_path)
+    ids = {img.name: img.image_id for img in db.read_all_images()}
+    missing = [n for n in names if n not in ids]
+    if missing:
+        raise ReconstructionError(f"COLMAP did not import {len(missing)} images, e.g. {missing[0]}")
+    for name, _, f, *_ in keyframes:
+        kp = np.concatenate([f.keypoints + 0.5, f.scales[:, None], np.zeros((len(f), 1), np.float32)],
+                            axis=1).astype(np.float32)
+        db.write_keypoints(ids[name], kp)
+        db.write_descriptors(ids[name], pycolmap.FeatureDescriptors(
+            colmap_descriptor_type(ftype), encode_descriptors(f.descriptors, ftype)))
+    n_verified = 0
+    pair_results = match_pairs([k.features for k in keyframes], pairs, matcher, camera, conf,
+                               workers=workers)
+    for k, ((i, j), (m, geometry)) in enumerate(zip(pairs, pair_results)):
+        if len(m) >= conf["min_matches"]:
+            id1, id2 = ids[names[i]], ids[names[j]]
+            db.write_matches(id1, id2, m.astype(np.uint32))
+            inl, E, R_rel, t_rel = geometry
+            if inl.sum() >= conf["min_inliers"]:
+                db.write_two_view_geometry(id1, id2, pycolmap.TwoViewGeometry(
+                    config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
+                    cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(R_rel), t_rel),
+                    inlier_matches=m[inl].astype(np.uint32)))
+                n_verified += 1
+        if (k + 1) % max(1, len(pairs) // 10) == 0:
+            log.info("matched and verified %d/%d pairs (%d verified)", k + 1, len(pairs), n_verified)
+    db.close()
+    return ids, n_verified
 
 
 def _workers(num_threads: int) -> int:
@@ -505,29 +605,100 @@ def collapsed_images(rec, min_depth_ratio: float) -> list[int]:
     return sorted(i for i, d in depths.items() if not d >= min_depth_ratio * ref)
 
 
-def map_database(db_path: Path, image_root: Path, work: Path, conf: dict):
+def map_database(db_path: Path, image_root: Path, work: Path, conf: dict,
+                 mapped: list[str] | None = None, report: dict | None = None):
     """COLMAP's mapper on a database with :func:`make_conf` settings, the largest model kept
     and a scale collapse in it recovered (:func:`recover_collapse`), in the folder ``work``.
+
+    ``mapped``: names of the images to map (None: all); the database's other images are then
+    registered into the model by PnP (:func:`localize_unmapped`). ``report``, when given,
+    receives ``n_images`` (the database's), ``n_mapped_registered`` and ``n_localized``.
 
     Returns ``(model or None when the mapper made none, number of models, collapse summary or
     None)``. The mapper writes to the database; pass a copy to keep the original unchanged."""
     import pycolmap
 
-    models = _map(pycolmap, db_path, image_root, work, conf)
+    models = _map(pycolmap, db_path, image_root, work, conf, image_names=mapped)
     if not models:
         return None, 0, None
     best = max(models.values(), key=lambda r: r.num_reg_images())
-    best, collapse = recover_collapse(best, db_path, image_root, work, conf)
+    best, collapse = recover_collapse(best, db_path, image_root, work, conf, image_names=mapped)
+    if mapped is None:
+        return best, len(models), collapse
+    n_mapped = int(best.num_reg_images())
+    n_localized = localize_unmapped(best, db_path, conf)
+    database = pycolmap.Database.open(str(db_path))
+    n_images = int(database.num_images())
+    database.close()
+    if report is not None:
+        report.update(n_images=n_images, n_mapped_registered=n_mapped, n_localized=int(n_localized))
     return best, len(models), collapse
 
 
-def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_keyframes: int):
+def localize_unmapped(rec, db_path: Path, conf: dict) -> int:
+    """Register the database's unregistered images into ``rec`` (in place) by COLMAP's PnP on
+    the model's points (``IncrementalMapper.register_next_image``: RANSAC with the configured
+    ``abs_pose_min_inliers`` / ``abs_pose_min_inlier_ratio``, then a pose refinement with the
+    intrinsics fixed); each registered image's inliers join the points' tracks. Neither the
+    points nor the mapped images move, and no point is added. Returns the number registered.
+
+    The images are tried in name order (video, then frame); an image whose matched images are
+    not registered finds no 2D-3D correspondences and stays out."""
+    import pycolmap
+
+    t = time.perf_counter()
+    opts = _incremental_options(pycolmap, conf)
+    cache_opts = pycolmap.DatabaseCacheOptions()
+    cache_opts.min_num_matches = int(opts.min_num_matches)
+    cache_opts.ignore_watermarks = bool(opts.ignore_watermarks)
+    database = pycolmap.Database.open(str(db_path))
+    try:
+        cache = pycolmap.DatabaseCache.create(database, cache_opts)
+    finally:
+        database.close()
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(rec)
+    mapper_opts = opts.get_mapper()
+    todo = sorted((img.name, iid) for iid, img in rec.images.items() if not img.has_pose)
+    new = [iid for _, iid in todo if mapper.register_next_image(mapper_opts, iid)]
+    mapper.end_reconstruction(False)
+    # the PnP keeps its RANSAC inliers (COLMAP: 12 px) in the tracks, which the mapper's bundle
+    # adjustment and filter would then clean; here the observations off by more than the
+    # mapper's filter bound go, and an image left with fewer than the PnP's minimum goes too
+    bound = float(mapper_opts.filter_max_reproj_error)
+    n_obs = n_dropped = 0
+    for iid in new:
+        img = rec.images[iid]
+        cam = rec.cameras[img.camera_id]
+        cfw = img.cam_from_world()
+        idx = [k for k, p in enumerate(img.points2D) if p.has_point3D()]
+        xyz = np.array([rec.points3D[img.points2D[k].point3D_id].xyz for k in idx]).reshape(-1, 3)
+        uv = np.array([img.points2D[k].xy for k in idx]).reshape(-1, 2)
+        R, tr = np.asarray(cfw.rotation.matrix()), np.asarray(cfw.translation)
+        proj = cam.img_from_cam(xyz @ R.T + tr)         # NaN behind the camera
+        err = np.linalg.norm(np.asarray(proj) - uv, axis=1)
+        for k in np.asarray(idx)[~(err <= bound)]:
+            rec.delete_observation(iid, int(k))
+        n_obs += int((err <= bound).sum())
+        if (err <= bound).sum() < int(conf["abs_pose_min_inliers"]):
+            rec.deregister_frame(img.frame_id)
+            n_dropped += 1
+    rec.update_point_3d_errors()
+    log.info("registered %d of %d unmapped keyframes into the model by PnP (%d observations "
+             "within %.0f px; %d images left with too few dropped again), %.0f s", len(new) - n_dropped,
+             len(todo), n_obs, bound, n_dropped, time.perf_counter() - t)
+    return len(new) - n_dropped
+
+
+def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_keyframes: int,
+                  mapped: list[str] | None = None):
     """:func:`map_database` with the configured seed, and again with the next seeds while the
     largest model holds fewer than ``incomplete_below_fraction`` of the ``n_keyframes``
     (at most ``incomplete_remap_attempts`` more mappings) -> ``(model or None, number of
     models, collapse summary, mapping summary)``, for the model holding the most keyframes.
 
-    The mapping summary: ``seeds`` tried, ``n_registered`` per seed, the ``seed`` kept.
+    The mapping summary: ``seeds`` tried, ``n_registered`` per seed, the ``seed`` kept, and
+    with ``mapped`` (a strided mapping) ``strided``: :func:`map_database`'s report for it.
     (``register``'s new mappings start after the last seed tried.)"""
     tried, n_reg, best, kept = [], [], (None, 0, None), None
     for k in range(int(conf["incomplete_remap_attempts"]) + 1):
@@ -539,17 +710,23 @@ def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_key
                         100 * conf["incomplete_below_fraction"], seed)
         sub = work / f"seed_{seed}"
         sub.mkdir(parents=True, exist_ok=True)
-        rec, n_models, collapse = map_database(db_path, image_root, sub, dict(conf, seed=seed))
+        report: dict = {}
+        rec, n_models, collapse = map_database(db_path, image_root, sub, dict(conf, seed=seed), mapped,
+                                               report)
         tried.append(seed)
         n_reg.append(0 if rec is None else int(rec.num_reg_images()))
         if rec is not None and (kept is None or n_reg[-1] > max(n_reg[:-1])):
-            best, kept = (rec, n_models, collapse), seed
+            best, kept, strided = (rec, n_models, collapse), seed, report
         if max(n_reg) >= conf["incomplete_below_fraction"] * n_keyframes:
             break
-    return (*best, {"seeds": tried, "n_registered": n_reg, "seed": kept})
+    summary = {"seeds": tried, "n_registered": n_reg, "seed": kept}
+    if mapped is not None and kept is not None:
+        summary["strided"] = strided
+    return (*best, summary)
 
 
-def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dict):
+def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dict,
+                     image_names: list[str] | None = None):
     """Deregister the collapsed images of ``rec`` (:func:`collapsed_images`) and let the mapper
     continue from the rest, at most ``conf['collapse_retries']`` times; images still collapsed
     after that are left unregistered. Returns the model (the input object when nothing
@@ -559,7 +736,8 @@ def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dic
 
     Points that reproject worse than 4 px (COLMAP's filter bound) once the collapsed images are
     gone are deleted before the mapper continues: the bundle adjustment had pulled the points
-    seen on both sides of the collapse between the two scales."""
+    seen on both sides of the collapse between the two scales. ``image_names``: the images the
+    continuation may register (None: all), as :func:`map_database`'s ``mapped``."""
     import pycolmap
 
     conf = make_conf(conf)
@@ -592,7 +770,8 @@ def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dic
             shutil.rmtree(d, ignore_errors=True)
             d.mkdir(parents=True)
         rec.write(start)
-        models = _map(pycolmap, db_path, image_root, out, conf, input_path=start)
+        models = _map(pycolmap, db_path, image_root, out, conf, input_path=start,
+                      image_names=image_names)
         info["rounds"] += 1
         if models:
             rec = max(models.values(), key=lambda r: r.num_reg_images())
@@ -600,9 +779,10 @@ def recover_collapse(rec, db_path: Path, image_root: Path, work: Path, conf: dic
 
 
 def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
-         input_path: Path | None = None) -> dict:
+         input_path: Path | None = None, image_names: list[str] | None = None) -> dict:
     """COLMAP's mapper on the database -> {index: Reconstruction}; an incremental mapping
-    continues the model in ``input_path`` when given."""
+    continues the model in ``input_path`` when given. ``image_names``: map only these images
+    (None: all)."""
     if conf["mapper"] == "global":
         opts = pycolmap.GlobalPipelineOptions()
         opts.num_threads = int(conf["num_threads"])
@@ -614,7 +794,17 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
         ba.refine_focal_length = False
         ba.refine_principal_point = False
         ba.refine_extra_params = False
+        if image_names is not None:
+            opts.image_names = list(image_names)
         return pycolmap.global_mapping(db_path, image_root, out, opts)
+    opts = _incremental_options(pycolmap, conf)
+    if image_names is not None:
+        opts.image_names = list(image_names)
+    return pycolmap.incremental_mapping(db_path, image_root, out, opts, input_path=input_path or "")
+
+
+def _incremental_options(pycolmap, conf: dict):
+    """``pycolmap.IncrementalPipelineOptions`` of a :func:`make_conf` configuration."""
     opts = pycolmap.IncrementalPipelineOptions()
     opts.ba_refine_focal_length = False
     opts.ba_refine_principal_point = False
@@ -630,7 +820,7 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
     opts.ba_local_function_tolerance = float(conf["ba_local_function_tolerance"])
     opts.ba_global_max_num_iterations = int(conf["ba_global_max_iterations"])
     opts.num_threads = int(conf["num_threads"])
-    return pycolmap.incremental_mapping(db_path, image_root, out, opts, input_path=input_path or "")
+    return opts
 
 
 def main(videos: list[str], tables: list[str], masks: list[str], image_dirs: list[str],

@@ -129,13 +129,16 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
 
     import pycolmap
 
-    from .reconstruction import map_database
+    from .reconstruction import map_database, mapped_names
 
     summary = json.loads(Path(remap["summary"]).read_text())
     rconf = summary["conf"]
     # after the seeds reconstruct tried (it maps again when a model is incomplete)
     last = max(summary.get("mapping", {}).get("seeds") or [int(rconf.get("seed", 0))])
     db = Path(remap["database"])
+    # with reconstruct.mapping_stride > 1 only the keyframes reconstruct mapped are mapped again
+    kf_path = Path(keyframes) if keyframes else Path(remap["summary"]).with_name("keyframes.parquet")
+    mapped = mapped_names(kf_path)
     errors = [str(first)]
     for k in range(1, attempts + 1):
         seed = last + k
@@ -149,7 +152,7 @@ def _remap_and_register(first: TrustError, sfm_dir: str, mesh_ply: str, conf: di
                     shutil.copy(f"{db}{suffix}", tmp / f"database.db{suffix}")  # the mapper writes
             (tmp / "models").mkdir()
             rec, _, collapse = map_database(tmp / "database.db", Path(remap["image_root"]),
-                                            tmp / "models", mconf)
+                                            tmp / "models", mconf, mapped)
             if rec is None:
                 errors.append(f"mapping with seed {seed} gave no model")
                 continue

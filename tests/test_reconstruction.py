@@ -298,6 +298,76 @@ def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
     assert summary["n_registered"] == max(mapping["n_registered"]) <= 0.6 * summary["n_keyframes"], summary
 
 
+def test_unmapped_keyframes_are_paired_with_their_mapped_neighbours():
+    from calyxcheck.reconstruction import localization_pairs
+
+    videos = ["a"] * 7 + ["b"] * 4
+    mapped = np.zeros(11, bool)
+    mapped[[0, 3, 6, 7, 10]] = True
+    pairs = localization_pairs(videos, mapped, 1)
+    assert pairs == [(0, 1), (0, 2), (1, 3), (2, 3), (3, 4), (3, 5), (4, 6), (5, 6),
+                     (7, 8), (7, 9), (8, 10), (9, 10)]
+    two = localization_pairs(videos, mapped, 2)
+    assert set(pairs) < set(two) and (1, 6) in two and (0, 4) in two
+    assert all(videos[i] == videos[j] for i, j in two)   # never across videos
+    assert localization_pairs(videos, np.ones(11, bool), 2) == []
+
+
+def test_keyframes_are_mapped_by_motion_or_at_most_every_nth(tiny_ref):
+    """On the tiny reference's slow frames: with no motion bound every keyframe is mapped;
+    with one no frame reaches, every third (the stride); with 12 px, in between, and never more
+    than 2 unmapped keyframes in a row."""
+    from calyxcheck.reconstruction import make_conf, select_keyframes
+
+    root, _ = tiny_ref
+    ref = root / "frames" / "ref"
+    fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
+    ext = make_extractor({})
+    flags = {}
+    for flow in (0.0, 12.0, 1e9):
+        conf = make_conf(dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=flow))
+        flags[flow] = np.array([k.mapped for k in select_keyframes(fs, ext, conf)])
+    n = len(flags[0.0])
+    assert flags[0.0].all()
+    assert np.flatnonzero(flags[1e9]).tolist() == list(range(0, n, 3))
+    assert n / 3 < flags[12.0].sum() < n, flags[12.0].sum()
+    runs = np.diff(np.flatnonzero(np.r_[True, flags[12.0], True]))
+    assert runs.max() <= 3, runs
+
+
+def test_a_strided_reference_localizes_the_unmapped_keyframes(world, tiny_ref, tmp_path):
+    """``mapping_stride: 3`` on the tiny reference's frames (no motion bound reached): a third
+    of the keyframes are mapped, the rest registered by PnP afterwards; as many keyframes
+    register as with every keyframe mapped (>= 0.9), and all of them -- mapped and localized --
+    lie within the same 0.3 mm (mean) / 1.0 mm (max) of the truth after a similarity fit."""
+    import pycolmap
+
+    _, _, tr = world
+    root, full = tiny_ref
+    ref = root / "frames" / "ref"
+    fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
+    summary = reconstruct([fs], CAM, root / "frames", tmp_path / "ref",
+                          dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=1e9))
+    n = summary["n_keyframes"]
+    assert n == full["n_keyframes"]
+    assert summary["n_mapped_keyframes"] == len(range(0, n, 3))
+    assert summary["n_pairs"] < full["n_pairs"]
+    assert summary["registered_fraction"] >= 0.9, summary
+    kf = pq.read_table(tmp_path / "ref" / "keyframes.parquet").to_pydict()
+    assert sum(kf["mapped"]) == summary["n_mapped_keyframes"]
+    localized = [r for r, m in zip(kf["registered"], kf["mapped"]) if not m]
+    assert np.mean(localized) >= 0.9, localized
+    rec = pycolmap.Reconstruction(tmp_path / "ref" / "sfm")
+    err = _centre_errors(rec, tmp_path / "ref" / "keyframes.parquet", tr)
+    assert len(err) == summary["n_registered"]
+    assert np.mean(err) < 0.3 and np.max(err) < 1.0, (np.mean(err), np.max(err))
+    assert summary["reprojection_px"] < 1.0     # the PnP's 12 px inliers are filtered
+    strided = summary["mapping"]["strided"]
+    assert strided["n_images"] == n, strided
+    assert strided["n_mapped_registered"] + strided["n_localized"] == summary["n_registered"]
+    assert "strided_first" not in summary
+
+
 def test_vocabulary_seeding_is_scipys_kmeans_pp_pick_for_pick():
     """The incremental k-means++ seeding gives SciPy's ``kmeans2(minit="++")`` result exactly
     (the reference models must not change with the faster trainer), on clustered data and on
@@ -314,3 +384,25 @@ def test_vocabulary_seeding_is_scipys_kmeans_pp_pick_for_pick():
         ours, _ = kmeans2(x, kmeans_pp(x, 24, seed), minit="matrix", iter=3)
         scipy_, _ = kmeans2(x, 24, minit="++", seed=seed, iter=3)
         np.testing.assert_array_equal(ours, scipy_)
+
+
+def test_a_strided_mapping_that_falls_short_is_redone_with_every_keyframe(tiny_ref, tmp_path):
+    """Where the strided model holds fewer than ``incomplete_below_fraction`` of the keyframes
+    (here forced by a bound no model meets), the pairs are formed, matched and mapped again
+    with every keyframe mapped, the default path; reconstruction.json keeps the first try."""
+    import pycolmap
+
+    root, full = tiny_ref
+    ref = root / "frames" / "ref"
+    fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
+    summary = reconstruct([fs], CAM, root / "frames", tmp_path / "ref",
+                          dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=1e9,
+                               incomplete_below_fraction=1.01, incomplete_remap_attempts=0))
+    first = summary["strided_first"]
+    assert first["n_mapped_keyframes"] == len(range(0, full["n_keyframes"], 3)), first
+    assert first["n_pairs"] < summary["n_pairs"] == full["n_pairs"]
+    assert summary["n_mapped_keyframes"] == summary["n_keyframes"] == full["n_keyframes"]
+    assert "strided" not in summary["mapping"]
+    assert all(pq.read_table(tmp_path / "ref" / "keyframes.parquet")["mapped"].to_pylist())
+    assert summary["registered_fraction"] >= 0.9, summary
+    assert pycolmap.Reconstruction(tmp_path / "ref" / "sfm").num_reg_images() == summary["n_registered"]

@@ -293,6 +293,33 @@ properties:
         type: integer
         minimum: 0
         default: 12
+      mapping_stride:
+        description: >-
+          1 maps every keyframe. n > 1 maps only some: a keyframe is mapped when the median
+          image motion of its matches to the last mapped keyframe of its video reaches
+          mapping_min_flow_px, or n keyframes after the last mapped one. The sequential and
+          retrieval pairs are formed among the mapped keyframes; every other keyframe is paired
+          with localize_neighbours mapped keyframes on each side and registered into the model
+          by PnP afterwards, without bundle adjustment. Mapping time grows faster than the
+          number of images: this is the lever for long, slow reference videos, where nearly
+          every frame is a keyframe.
+        type: integer
+        minimum: 1
+        default: 1
+      mapping_min_flow_px:
+        description: >-
+          With mapping_stride > 1, a keyframe is mapped when the median motion of its matches
+          to the last mapped keyframe reaches this many pixels.
+        type: number
+        minimum: 0
+        default: 30.0
+      localize_neighbours:
+        description: >-
+          With mapping_stride > 1, an unmapped keyframe is paired with this many mapped
+          keyframes before it and this many after it in its video.
+        type: integer
+        minimum: 1
+        default: 2
       vocabulary_size:
         description: Visual words of the VLAD vocabulary trained on the phantom's keyframes.
         type: integer
