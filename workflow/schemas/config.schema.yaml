@@ -420,7 +420,9 @@ properties:
           holding the most keyframes is kept (reconstruction.json "mapping"). The 2-thread
           mapper does not repeat exactly: one mapping of the tiny cohort in CI left 120 of
           958 keyframes out, where 4 mappings here (seeds 0-2, one on a loaded machine) held
-          956. Demo models hold 0.99-1.0.
+          956. Demo models hold 0.99-1.0. A strided mapping (mapping_stride > 1) below this
+          share is not mapped again with the next seed: the pairs are matched and mapped
+          again with every keyframe mapped (reconstruction.json "strided_first").
         type: number
         minimum: 0
         maximum: 1
