@@ -284,7 +284,7 @@ def few_registered(tmp_path_factory):
     frames_main(video, d / "images", d / "frames.parquet", d / "mask.png", {"stride": 1})
     fs = FrameSet("ref.1", d / "images", d / "frames.parquet", d / "mask.png")
 
-    def fake_map(_pycolmap, db_path, _image_root, _out, _conf):
+    def fake_map(_pycolmap, db_path, _image_root, _out, _conf, **_):
         db = pycolmap.Database.open(db_path)
         names = sorted(img.name for img in db.read_all_images())
         db.close()
