@@ -28,7 +28,7 @@ K = 8                                   # clusters: D = 8 * 512 = 4096
 RESIZE_PX = 128                         # the network sees 128 px frames: 4x faster than 256 px
 REF_FRAMES = list(range(300, 324, 2))   # 12 frames along the major calyx (as test_backends.py)
 QUERY = [303, 311, 319]                 # held out, between keyframes
-KEYFRAME_COLUMNS = ["video_id", "frame", "name", "image_id", "n_features", "registered"]
+KEYFRAME_COLUMNS = ["video_id", "frame", "name", "image_id", "n_features", "registered", "mapped"]
 
 
 def _conf(ckpt=None) -> dict:
