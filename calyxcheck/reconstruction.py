@@ -202,28 +202,30 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict,
             grey, f = done
             if len(f) < 20:
                 continue
-            keep = last is None or since >= conf["max_keyframe_gap"]
-            if not keep:
-                m = match(last.descriptors, f.descriptors)
-                if len(m) < 30:
-                    keep = True  # the view changed a lot: keep it so the chain is not broken
-                else:
-                    flow = np.linalg.norm(last.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
-                    keep = float(np.median(flow)) >= conf["min_flow_px"]
+            # a frame that matches its reference by fewer than 30 features is kept (mapped):
+            # the view changed a lot, and the chain must not break there
+            keep = (last is None or since >= conf["max_keyframe_gap"]
+                    or _moved(last, f, conf["min_flow_px"]))
             if keep:
                 g = None if describe is None else np.asarray(describe(grey, mask), np.float32)
-                mapped = True
-                if stride > 1 and last_mapped is not None and since_mapped + 1 < stride:
-                    m = match(last_mapped.descriptors, f.descriptors)
-                    if len(m) >= 30:
-                        flow = np.linalg.norm(last_mapped.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
-                        mapped = float(np.median(flow)) >= conf["mapping_min_flow_px"]
+                mapped = (stride <= 1 or last_mapped is None or since_mapped + 1 >= stride
+                          or _moved(last_mapped, f, conf["mapping_min_flow_px"]))
                 out.append(Keyframe(f"{rel}/{name}", int(frame), f, g, mapped))
                 last, since = f, 0
                 last_mapped, since_mapped = (f, 0) if mapped else (last_mapped, since_mapped + 1)
     log.info("%s: %d keyframes of %d frames, %d to map (median %d features)", fs.video_id, len(out),
              len(frames), sum(k.mapped for k in out), int(np.median([len(k.features) for k in out])) if out else 0)
     return out
+
+
+def _moved(ref: Features, f: Features, min_flow_px: float) -> bool:
+    """Whether the median image motion of ``f``'s matches to ``ref`` reaches ``min_flow_px``
+    -- or they share fewer than 30 matches."""
+    m = match(ref.descriptors, f.descriptors)
+    if len(m) < 30:
+        return True
+    flow = np.linalg.norm(ref.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
+    return float(np.median(flow)) >= min_flow_px
 
 
 def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[int, int]]:

@@ -68,10 +68,9 @@ def kmeans_pp(data: np.ndarray, k: int, seed: int) -> np.ndarray:
     rng = np.random.RandomState(seed)
     init = np.empty((int(k), data.shape[1]))
     init[0] = data[rng.randint(data.shape[0])]
-    d2 = cdist(init[:1], data, metric="sqeuclidean")[0]
+    d2 = np.full(len(data), np.inf)
     for i in range(1, int(k)):
-        if i > 1:
-            np.minimum(d2, cdist(init[i - 1:i], data, metric="sqeuclidean")[0], out=d2)
+        np.minimum(d2, cdist(init[i - 1:i], data, metric="sqeuclidean")[0], out=d2)
         cum = (d2 / d2.sum()).cumsum()
         init[i] = data[int(np.searchsorted(cum, rng.uniform()))]
     return init
