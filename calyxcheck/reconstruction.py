@@ -678,11 +678,11 @@ def localize_unmapped(rec, db_path: Path, conf: dict) -> int:
         uv = np.array([img.points2D[k].xy for k in idx]).reshape(-1, 2)
         R, tr = np.asarray(cfw.rotation.matrix()), np.asarray(cfw.translation)
         proj = cam.img_from_cam(xyz @ R.T + tr)         # NaN behind the camera
-        err = np.linalg.norm(np.asarray(proj) - uv, axis=1)
-        for k in np.asarray(idx)[~(err <= bound)]:
+        ok = np.linalg.norm(np.asarray(proj) - uv, axis=1) <= bound
+        for k in np.asarray(idx)[~ok]:
             rec.delete_observation(iid, int(k))
-        n_obs += int((err <= bound).sum())
-        if (err <= bound).sum() < int(conf["abs_pose_min_inliers"]):
+        n_obs += int(ok.sum())
+        if ok.sum() < int(conf["abs_pose_min_inliers"]):
             rec.deregister_frame(img.frame_id)
             n_dropped += 1
     rec.update_point_3d_errors()
