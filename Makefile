@@ -8,6 +8,8 @@ VENV     := .venv
 BIN      := $(VENV)/bin
 STAMP    := $(VENV)/.installed
 CORES    ?= 2
+# pytest-xdist workers for make test (each test's own Snakemake runs use up to 2 cores)
+TEST_WORKERS ?= 2
 DEMO_DIR ?= data/demo
 DEMO_OUT ?= results/demo
 SEED     ?= 7
@@ -74,7 +76,7 @@ demo: $(STAMP) system-deps $(DEMO_DIR)/config.yaml
 	@test ! -f $(DEMO_OUT)/evaluation/summary.md || echo "evaluation:    $(DEMO_OUT)/evaluation/summary.md"
 
 test: $(STAMP) system-deps browser
-	$(BIN)/pytest -q --durations=12
+	$(BIN)/pytest -q --durations=12 -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 lint: $(STAMP)
 	$(BIN)/snakemake --lint --configfile $(DEMO_DIR)/config.yaml

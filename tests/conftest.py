@@ -1,0 +1,21 @@
+"""Test-session settings shared by every module.
+
+``make test`` runs the suite in two pytest-xdist workers, one module per worker at a time
+(``--dist loadfile``, so a module's fixtures are built once). The tiny end-to-end pipeline
+module takes about two thirds of the suite's time on its own, so it is collected first and
+starts at once on one worker while the other works through the rest; collected where it sorts,
+it would start last and the suite would wait for it alone.
+"""
+
+from __future__ import annotations
+
+# slowest first (seconds on two cores, alone): the tiny pipeline ~700, the interruption chain ~60
+FIRST = ("test_pipeline_tiny.py", "test_interruption.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    def rank(item) -> int:
+        name = item.path.name
+        return FIRST.index(name) if name in FIRST else len(FIRST)
+
+    items.sort(key=rank)           # stable: the order within and among the others is kept
