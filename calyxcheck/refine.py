@@ -23,7 +23,9 @@ already mapped into CT by a global similarity, piece by piece against the CT wal
    points outside the lumen and the anchor residual; breaks and shared points are tried
    apart and the better fit to the wall is kept. With ``runs_as_groups`` (set by register
    when the global similarity came from the longest run alone) every run is a group of its
-   own. A small group (< ``min_points`` wall points) with no anchor is deregistered;
+   own. A small group (< ``min_points`` wall points) with no anchor is deregistered, and so
+   is a run with fewer than ``min_points`` wall points of its own (nothing but its breaks
+   would hold it);
 4. **segments**: each run is split into overlapping windows of ``segment_keyframes``; each
    gets a similarity ``S_j`` (initialised from its group's, or from that scaled where the
    segment's points alone fit the wall markedly better at another scale), and all are refined
@@ -517,7 +519,24 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
 
     placed = {anchor}
     report["placement"] = {}
-    unplaced: list[int] = []        # images deregistered: short runs (runs_as_groups), small unconnected groups
+    # images deregistered: runs without wall points, short runs (runs_as_groups), small
+    # unconnected groups
+    unplaced: list[int] = []
+    # A run with fewer than min_points wall points of its own gets no wall term in the joint
+    # refinement and shares no camera with another run: only its breaks -- where the model
+    # is wrong -- and the prior hold it, so it stays where the global similarity put it
+    # (paper seed 1 with mapping_stride 4: ref1's first two keyframes, 35 mm from the truth;
+    # their points are mostly the next run's). Deregistered, unless no run has wall points.
+    run_wall = [0] * len(st["runs"])
+    for j in range(nseg):
+        run_wall[st["seg_run"][j]] += len(Xs[j])
+    without = [k for k, n in enumerate(run_wall) if n < conf["min_points"]]
+    if len(without) == len(run_wall):
+        without = []
+    for k in without:
+        unplaced += st["runs"][k]
+    report["runs_without_wall_points"] = [len(st["runs"][k]) for k in without]   # their keyframes
+    weak = set(unplaced)
     if conf["place_groups"]:
         # per good point: observations per group (a group's segments), for the shared-point anchors
         pt_groups = []
@@ -537,7 +556,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
             for k, run in enumerate(st["runs"]):
                 g = st["group_of_run"][k]
                 if len(run) < conf["min_run_keyframes"] and g != anchor:
-                    unplaced += run
+                    unplaced += [i for i in run if i not in weak]
                     pending.discard(g)
                     T_group[g] = T_group[anchor].copy()
                     report["placement"][int(g)] = {"short_run_deregistered": len(run)}
@@ -553,6 +572,8 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                     continue
                 b_src, b_dst, b_from = [], [], set()
                 for a, b in st["breaks"]:
+                    if a in weak or b in weak:
+                        continue
                     ga = st["group_of_run"][_run_index(st, a)]
                     gb = st["group_of_run"][_run_index(st, b)]
                     for me, other, im_me, im_other in ((ga, gb, a, b), (gb, ga, b, a)):
@@ -608,7 +629,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                         # too few points to place and nothing to place them by (demo seed 0
                         # phantom B: a run of one keyframe, 224 mm off): deregistered
                         unplaced += [iid for k, run in enumerate(st["runs"])
-                                     if st["group_of_run"][k] == g for iid in run]
+                                     if st["group_of_run"][k] == g for iid in run if iid not in weak]
                 break
             g = min(ready, key=lambda g: (tried[g][1], g))
             (n_b, n_p, _, _), _, kind, T, info = tried[g]

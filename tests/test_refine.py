@@ -219,6 +219,31 @@ def test_a_lone_camera_off_the_path_is_left_out_not_cut():
     assert len(after) == len(rows) - 1 and after.mean() < 0.4, after.mean()
 
 
+def test_a_run_without_wall_points_of_its_own_is_deregistered():
+    """The first two cameras of the video put 35 mm off the path together (as the mapper
+    placed ref1's first two keyframes of paper seed 1 with mapping_stride 4): a break cuts
+    them off as a run of two, whose points are mostly the next cameras' (a point's observers
+    are the cameras behind it), so no wall term holds the run and it would stay 35 mm off.
+    It is deregistered; the rest is corrected as without it."""
+    rec, rows, gt = _drifted_model(np.random.default_rng(0))
+    verts, faces = _torus()
+    for iid in (1, 2):                           # image ids of frames 0 and 1
+        img = rec.images[iid]
+        R = np.asarray(img.cam_from_world().rotation.matrix())
+        c = np.asarray(img.projection_center()) + np.array([0.0, 0.0, 35.0])
+        img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+    rec, report = refine_piecewise(rec, verts, faces, rows,
+                                   {"reregister_anchor": False, "segment_keyframes": 20,
+                                    "segment_overlap": 6})
+    assert report["n_breaks"] == 1 and report["run_lengths"][0] == 2, report
+    assert report["runs_without_wall_points"] == [2], report
+    assert not rec.images[1].has_pose and not rec.images[2].has_pose
+    name = {r["name"]: r["frame"] for r in rows}
+    after = np.array([np.linalg.norm(im.projection_center() - gt[name[im.name]])
+                      for im in rec.images.values() if im.has_pose])
+    assert len(after) == len(rows) - 2 and after.mean() < 0.4 and after.max() < 2.0, after
+
+
 def _hinge_second_video(rec, rows, first: int, angle_deg: float, scale: float):
     """Name the keyframes from ``first`` on a second video, and move that video's part of the
     model by a similarity about its first camera (a rotation ``angle_deg`` about the vertical
