@@ -302,7 +302,10 @@ properties:
           with localize_neighbours mapped keyframes on each side and registered into the model
           by PnP afterwards, without bundle adjustment. Mapping time grows faster than the
           number of images: this is the lever for long, slow reference videos, where nearly
-          every frame is a keyframe.
+          every frame is a keyframe (4 on the slow 320 px paper videos, seeds 0-2: stage 1
+          3.6-3.8x faster, cameras 0.14-0.17 mm from the truth against 0.09-0.12). On the faster demo
+          videos the mapped keyframes fell apart, and reconstruct then maps every keyframe
+          after all (incomplete_below_fraction), so the default stays 1.
         type: integer
         minimum: 1
         default: 1
