@@ -104,6 +104,21 @@ def _errors(rec, rows, gt):
                      for img in rec.images.values()])
 
 
+def _move_camera(rec, image_id: int, offset_mm) -> None:
+    """Shift one camera's centre by ``offset_mm`` (3,), keeping its rotation: a mapper's misplaced camera."""
+    img = rec.images[image_id]
+    R = np.asarray(img.cam_from_world().rotation.matrix())
+    c = np.asarray(img.projection_center()) + np.asarray(offset_mm, float)
+    img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+
+
+def _registered_errors(rec, rows, gt):
+    """(n,) camera centre errors of the images that still have a pose."""
+    name = {r["name"]: r["frame"] for r in rows}
+    return np.array([np.linalg.norm(im.projection_center() - gt[name[im.name]])
+                     for im in rec.images.values() if im.has_pose])
+
+
 def test_weighted_umeyama_recovers_similarity():
     rng = np.random.default_rng(1)
     src = rng.normal(size=(50, 3))
@@ -204,18 +219,13 @@ def test_a_lone_camera_off_the_path_is_left_out_not_cut():
     rec, rows, gt = _drifted_model(np.random.default_rng(0))
     verts, faces = _torus()
     lone = 61
-    img = rec.images[lone]
-    R = np.asarray(img.cam_from_world().rotation.matrix())
-    c = np.asarray(img.projection_center()) + np.array([0.0, 0.0, 40.0])
-    img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+    _move_camera(rec, lone, [0.0, 0.0, 40.0])
     rec, report = refine_piecewise(rec, verts, faces, rows,
                                    {"reregister_anchor": False, "segment_keyframes": 20,
                                     "segment_overlap": 6})
     assert report["n_spikes"] == 1 and report["n_breaks"] == 0 and report["n_runs"] == 1, report
     assert not rec.images[lone].has_pose
-    name = {r["name"]: r["frame"] for r in rows}
-    after = np.array([np.linalg.norm(im.projection_center() - gt[name[im.name]])
-                      for im in rec.images.values() if im.has_pose])
+    after = _registered_errors(rec, rows, gt)
     assert len(after) == len(rows) - 1 and after.mean() < 0.4, after.mean()
 
 
@@ -228,19 +238,14 @@ def test_a_run_without_wall_points_of_its_own_is_deregistered():
     rec, rows, gt = _drifted_model(np.random.default_rng(0))
     verts, faces = _torus()
     for iid in (1, 2):                           # image ids of frames 0 and 1
-        img = rec.images[iid]
-        R = np.asarray(img.cam_from_world().rotation.matrix())
-        c = np.asarray(img.projection_center()) + np.array([0.0, 0.0, 35.0])
-        img.frame.set_cam_from_world(img.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ c))
+        _move_camera(rec, iid, [0.0, 0.0, 35.0])
     rec, report = refine_piecewise(rec, verts, faces, rows,
                                    {"reregister_anchor": False, "segment_keyframes": 20,
                                     "segment_overlap": 6})
     assert report["n_breaks"] == 1 and report["run_lengths"][0] == 2, report
     assert report["runs_without_wall_points"] == [2], report
     assert not rec.images[1].has_pose and not rec.images[2].has_pose
-    name = {r["name"]: r["frame"] for r in rows}
-    after = np.array([np.linalg.norm(im.projection_center() - gt[name[im.name]])
-                      for im in rec.images.values() if im.has_pose])
+    after = _registered_errors(rec, rows, gt)
     assert len(after) == len(rows) - 2 and after.mean() < 0.4 and after.max() < 2.0, after
 
 
