@@ -26,10 +26,10 @@ in the workflow, and only interpolated.
 
 A finished configuration is not run again (Snakemake finds its outputs), so the script can be
 stopped and restarted; ``--report-only`` prints the tables of what is there. On a 2-core CPU
-``aliked-lightglue`` costs ~3 h per demo phantom (measured on demo seed 7 phantom A: 82 min of
-matching for 17 250 reference pairs, 0.29 s per pair on 2 threads, then ~3.3 s per query
-frame); on a GPU, minutes. Quote the CPU times as this machine's, beside SIFT's from the same
-run.
+``aliked-lightglue`` costs 1.5-3 h per demo phantom, by the machine's speed that day (demo seed 7
+phantom A: 35-82 min of matching for ~17 300 reference pairs, 0.12-0.29 s per pair on 2
+threads; ``register`` 33 min with two new mappings; 1.4-3.3 s per query frame), SIFT 7 min;
+on a GPU, minutes. Quote the CPU times as this machine's, beside SIFT's from the same session.
 """
 
 from __future__ import annotations
