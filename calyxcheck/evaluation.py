@@ -35,8 +35,8 @@ import pyarrow.parquet as pq
 
 from .accuracy import em_pose_error, pose_error
 from .camera import camera_center, qt_to_pose
-from .io import atomic_write_json
-from .reference import read_em_track, read_pose_table
+from .io import atomic_write_json, read_em_track
+from .reference import read_pose_table
 from .sheets import read_annotations
 
 log = logging.getLogger(__name__)

@@ -23,6 +23,7 @@ __all__ = [
     "atomic_write_image",
     "atomic_write_parquet",
     "read_sheet",
+    "read_em_track",
     "read_sheet_rows",
 ]
 
@@ -225,3 +226,16 @@ def atomic_write_json(path: str | os.PathLike, obj) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
     return Path(path)
+
+
+def read_em_track(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """EM TSV (``frame, t_s, qw, qx, qy, qz, tx, ty, tz``, tracker_from_sensor, mm) ->
+    frame (n,), sensor positions (n, 3) in the tracker frame."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh, delimiter="\t"))
+    need = {"frame", "tx", "ty", "tz"}
+    if not rows or not need <= set(rows[0]):
+        raise ValueError(f"{path}: an EM track needs the columns {sorted(need)}")
+    frame = np.array([int(r["frame"]) for r in rows])
+    pos = np.array([[float(r["tx"]), float(r["ty"]), float(r["tz"])] for r in rows])
+    return frame, pos

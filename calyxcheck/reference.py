@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import shutil
@@ -20,7 +19,7 @@ import trimesh
 
 from .accuracy import em_pose_error, pose_error, reconstruction_accuracy
 from .camera import camera_center, qt_to_pose
-from .io import atomic_write_json
+from .io import atomic_write_json, read_em_track
 from .registration import RegistrationError, register_to_mesh, similarity_parts
 
 log = logging.getLogger(__name__)
@@ -365,19 +364,6 @@ def read_pose_table(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     qt = np.stack([tab[c].to_numpy() for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")], axis=1)
     R, t = qt_to_pose(qt)
     return tab["frame"].to_numpy(), camera_center(R, t)
-
-
-def read_em_track(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """EM TSV (``frame, t_s, qw, qx, qy, qz, tx, ty, tz``, tracker_from_sensor, mm) ->
-    frame (n,), sensor positions (n, 3) in the tracker frame."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh, delimiter="\t"))
-    need = {"frame", "tx", "ty", "tz"}
-    if not rows or not need <= set(rows[0]):
-        raise ValueError(f"{path}: an EM track needs the columns {sorted(need)}")
-    frame = np.array([int(r["frame"]) for r in rows])
-    pos = np.array([[float(r["tx"]), float(r["ty"]), float(r["tz"])] for r in rows])
-    return frame, pos
 
 
 def accuracy_main(model_ct: str, mesh_ply: str, reconstruction_json: str, keyframes: str,
