@@ -94,7 +94,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
         raise ValueError(f"a frame folder is given twice: {' '.join(args.frames)}")
     s = main(names, [str(d / "frames.parquet") for d in dirs], [str(d / "mask.png") for d in dirs],
              [str(d / "images") for d in dirs], args.intrinsics, roots[0], args.out,
-             json.loads(args.conf) if args.conf else {}, threads=args.threads)
+             json.loads(args.conf) if args.conf else {}, threads=args.threads,
+             em_tracks=_pairs(args.em, "--em"))
     print(f"{s['n_registered']}/{s['n_keyframes']} keyframes registered ({s['n_points']} points, "
           f"{s['reprojection_px']:.2f} px) -> {args.out}")
     return 0
@@ -187,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="reference folder to write (sfm/, database.db, keyframes.parquet, "
                    "reconstruction.json)")
     r.add_argument("--conf", default=None, help="JSON object of reconstruct settings (config.yaml's reconstruct)")
+    r.add_argument("--em", action="append", metavar="VIDEO=TRACK",
+                   help="EM track of an EM-tracked reference video (repeat per video): position priors")
     r.add_argument("--threads", type=int, default=2)
     r.set_defaults(func=_reconstruct)
 

@@ -13,14 +13,21 @@ Order-invariant SfM over the frames of all reference videos of one phantom, as i
 5. incremental (or global) mapping with the calibrated intrinsics held fixed; the largest model
    is kept.
 
-With ``mapping_stride`` n > 1 only some keyframes are mapped: a keyframe is mapped when the
-median image motion of its matches to the last mapped keyframe of its video reaches
-``mapping_min_flow_px``, or n keyframes after the last mapped one. The sequential and
-retrieval pairs are formed among the mapped keyframes; each other keyframe is paired with the
-``localize_neighbours`` mapped keyframes before and after it in its video and, once the model
-is built, registered into it by PnP on the model's points (:func:`localize_unmapped`), without
-bundle adjustment. Mapping cost grows faster than the number of images, so this is the lever
-for long, slow reference videos, where nearly every frame is a keyframe.
+With ``mapping_stride`` n > 1 (the default) only some keyframes are mapped: at most n
+keyframes apart, and closer where the view changes fast -- a keyframe is left out of the
+mapping only while it shares at least ``mapping_min_matches`` matches with the last mapped
+keyframe of its video at a median motion below ``mapping_min_flow_px``; where the next one
+would not, the one before it is mapped. The sequential and retrieval pairs are formed among
+the mapped keyframes; each other keyframe is paired with the ``localize_neighbours`` mapped
+keyframes before and after it in its video and, once the model is built, registered into it by
+PnP on the model's points (:func:`localize_unmapped`), without bundle adjustment, and its
+matches triangulated (``triangulate_unmapped``). Mapping cost grows faster than the number of
+images, so this is the lever for slow reference videos, where nearly every frame is a keyframe.
+
+With ``em_position_priors`` the keyframes of EM-tracked reference videos carry their tracked
+positions into the mapper as position priors (:func:`position_priors`): the global bundle
+adjustments hold the model's scale to the track, which keeps a weakly attached stretch from
+collapsing to a miniature, and the model comes out in the tracker's frame, in mm.
 """
 
 from __future__ import annotations
@@ -52,7 +59,7 @@ from .features import (
     normalized_keypoints,
     verify_pair,
 )
-from .io import atomic_write_json, atomic_write_parquet, merge_conf
+from .io import atomic_write_json, atomic_write_parquet, merge_conf, read_em_track
 from .retrieval import Vocabulary, top_k
 from .threads import ordered_map, own_threads_only
 
@@ -65,12 +72,18 @@ DEFAULT_CONF = {
     "min_sharpness_rel": 0.35,      # drop frames sharper than this share of the video's median only
     "sequential_overlap": 6,        # pairs with the next n keyframes of the same video
     "retrieval_k": 12,              # plus the n most similar keyframes of any reference video
-    # map a keyframe when the median motion since the last mapped one reaches
-    # mapping_min_flow_px, or n keyframes after it; the others are registered into the model by
-    # PnP afterwards (1: map them all)
-    "mapping_stride": 1,
-    "mapping_min_flow_px": 30.0,
+    # Map every n-th keyframe at most, and where the view changes fast, closer: a keyframe stays
+    # unmapped only while it shares >= mapping_min_matches matches with the last mapped one of
+    # its video (and, when mapping_min_flow_px is set, their median motion stays below it);
+    # where the next one would not, the one before it is mapped, so that consecutive mapped
+    # keyframes keep their overlap through a ridge swing or a turn in a cup. The others are
+    # registered into the model by PnP afterwards (1: map them all). Mapping time grows
+    # faster than the number of images; on demo seed 11, 40 % of the keyframes were mapped.
+    "mapping_stride": 4,
+    "mapping_min_matches": 80,
+    "mapping_min_flow_px": None,
     "localize_neighbours": 2,       # an unmapped keyframe's pairs: this many mapped ones each side
+    "triangulate_unmapped": True,   # ... and, once registered, its matches triangulated into points
     "vocabulary_size": 64,
     # NetVLAD checkpoint (calyxcheck.netvlad) for the retrieval pairs instead of VLAD; None: VLAD.
     # Its descriptors are stored in keyframes.parquet (global_descriptor) for localization.
@@ -78,6 +91,10 @@ DEFAULT_CONF = {
     "netvlad_resize_px": None,      # NetVLAD input: longer image side resized to this; None: native
     "min_matches": 15,              # matches written for a pair before verification
     "min_inliers": 15,              # two-view inliers for a verified pair
+    # ... and for a retrieval pair that is no sequential neighbour (a loop closure): on demo
+    # seed 11 B, 2-4 % of those with 15-29 inliers joined places > 15 mm apart (none above 30),
+    # and they misplaced a whole stretch of both videos
+    "retrieval_min_inliers": 30,
     "ransac_px": 1.0,               # essential-matrix RANSAC threshold, px
     "mapper": "incremental",        # incremental | global
     # incremental mapper: a frame registers on >= this many PnP inliers / this inlier share.
@@ -112,6 +129,14 @@ DEFAULT_CONF = {
     # continuation places them right is luck (environment-notes.md, "scale collapse").
     "collapse_depth_ratio": 0.2,
     "collapse_retries": 1,
+    # Position priors: the keyframes of an EM-tracked reference video carry their EM sensor
+    # position (tracker frame, mm) into the mapper, whose global bundle adjustments then hold
+    # the model to the track (COLMAP's pose priors, robust loss) and whose models come out in
+    # the tracker's frame at millimetre scale. The scale gauge is what a scale collapse and the
+    # drift across weakly connected junctions lose; the priors fix it.
+    "em_position_priors": True,
+    "em_prior_std_mm": 1.0,         # position prior standard deviation per axis, mm
+    "em_prior_robust_loss": True,   # Cauchy loss on the priors (COLMAP's scale: chi2(3) 95 %)
     "seed": 0,
     "num_threads": -1,              # COLMAP threads (-1: all cores)
 }
@@ -182,6 +207,7 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict,
     stride = int(conf.get("mapping_stride", 1))
     last_mapped: Features | None = None
     since_mapped = 0              # keyframes since the last mapped one
+    prev: Features | None = None  # the last keyframe, when it is not mapped
     rel = Path(fs.image_dir).parent.name + "/" + Path(fs.image_dir).name
 
     def read_and_extract(item) -> tuple[np.ndarray, Features] | None:
@@ -208,14 +234,39 @@ def select_keyframes(fs: FrameSet, extractor, conf: dict,
                     or _moved(last, f, conf["min_flow_px"]))
             if keep:
                 g = None if describe is None else np.asarray(describe(grey, mask), np.float32)
-                mapped = (stride <= 1 or last_mapped is None or since_mapped + 1 >= stride
-                          or _moved(last_mapped, f, conf["mapping_min_flow_px"]))
+                mapped = stride <= 1 or last_mapped is None
+                if not mapped and not _overlaps(last_mapped, f, conf):
+                    # the chain of mapped keyframes must not lose its overlap: where this one
+                    # shares too little with the last mapped keyframe, the one before it is
+                    # mapped (it still overlaps), and this one is judged against that
+                    mapped = prev is None
+                    if prev is not None:
+                        out[-1] = out[-1]._replace(mapped=True)
+                        last_mapped, since_mapped, prev = prev, 0, None
+                        mapped = not _overlaps(last_mapped, f, conf)
+                mapped = mapped or since_mapped + 1 >= stride
                 out.append(Keyframe(f"{rel}/{name}", int(frame), f, g, mapped))
                 last, since = f, 0
-                last_mapped, since_mapped = (f, 0) if mapped else (last_mapped, since_mapped + 1)
+                if mapped:
+                    last_mapped, since_mapped, prev = f, 0, None
+                else:
+                    since_mapped, prev = since_mapped + 1, f
     log.info("%s: %d keyframes of %d frames, %d to map (median %d features)", fs.video_id, len(out),
              len(frames), sum(k.mapped for k in out), int(np.median([len(k.features) for k in out])) if out else 0)
     return out
+
+
+def _overlaps(ref: Features, f: Features, conf: dict) -> bool:
+    """Whether the keyframe ``f`` is close enough to the mapped keyframe ``ref`` to be left out
+    of the mapping: they share at least ``mapping_min_matches`` matches (and at least 30), whose
+    median image motion stays below ``mapping_min_flow_px`` (None: any motion)."""
+    m = match(ref.descriptors, f.descriptors)
+    if len(m) < max(30, int(conf["mapping_min_matches"])):
+        return False
+    if conf["mapping_min_flow_px"] is None:
+        return True
+    flow = np.linalg.norm(ref.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
+    return float(np.median(flow)) < conf["mapping_min_flow_px"]
 
 
 def _moved(ref: Features, f: Features, min_flow_px: float) -> bool:
@@ -279,7 +330,7 @@ def localization_pairs(videos: list[str], mapped: np.ndarray, neighbours: int) -
 
 
 def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, out_dir: Path,
-                conf: dict | None = None) -> dict:
+                conf: dict | None = None, em_tracks: dict[str, Path] | None = None) -> dict:
     """Build the reference model of one phantom.
 
     Parameters
@@ -294,6 +345,11 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     of the keyframes (same field-stop mask as the features), stored in ``keyframes.parquet`` as
     the column ``global_descriptor`` (list<float32>, L2 = 1) for localization; the summary's
     ``retrieval`` says ``netvlad`` or ``vlad``.
+
+    ``em_tracks``: video id -> EM track TSV (:func:`calyxcheck.io.read_em_track`) of the
+    EM-tracked reference videos; with ``em_position_priors`` their keyframes' sensor positions
+    are the mapper's position priors (:func:`position_priors`), and the summary's
+    ``position_priors`` says how many.
 
     Returns the summary written to ``reconstruction.json``; raises ReconstructionError when the
     largest model holds fewer than ``min_registered_fraction`` of the keyframes.
@@ -347,20 +403,27 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     timings["retrieval_s"] = time.perf_counter() - t + netvlad_s
     names = [k.name for k in keyframes]
     mapped = np.array([k.mapped for k in keyframes], bool)
+    priors = (position_priors(keyframes, videos, em_tracks or {})
+              if conf["em_position_priors"] else {})
     timings.update(matching_s=0.0, mapping_s=0.0)
     strided_first = None
     while True:
         t = time.perf_counter()
         sub = np.flatnonzero(mapped)
-        pairs = [(int(sub[i]), int(sub[j])) for i, j in make_pairs([videos[k] for k in sub], conf, vlad[sub])]
-        pairs = sorted(set(pairs) | set(localization_pairs(videos, mapped, int(conf["localize_neighbours"]))))
+        sub_videos = [videos[k] for k in sub]
+        pairs = {(int(sub[i]), int(sub[j])) for i, j in make_pairs(sub_videos, conf, vlad[sub])}
+        # the retrieval pairs that are not sequential neighbours: loop closures, held to
+        # retrieval_min_inliers (a look-alike place elsewhere in the phantom verifies with few)
+        loops = pairs - {(int(sub[i]), int(sub[j]))
+                         for i, j in make_pairs(sub_videos, dict(conf, retrieval_k=0), vlad[sub])}
+        pairs = sorted(pairs | set(localization_pairs(videos, mapped, int(conf["localize_neighbours"]))))
         timings["retrieval_s"] += time.perf_counter() - t
         log.info("%d keyframes (%d to map), %d pairs", len(keyframes), int(mapped.sum()), len(pairs))
 
         t = time.perf_counter()
         db_path = out_dir / "database.db"
         ids, n_verified = _write_database(db_path, keyframes, pairs, camera, frames_root, ftype,
-                                          make_matcher(extractor.conf), conf, workers)
+                                          make_matcher(extractor.conf), conf, workers, priors, loops)
         timings["matching_s"] += time.perf_counter() - t
 
         t = time.perf_counter()
@@ -426,6 +489,8 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "reprojection_px": float(best.compute_mean_reprojection_error()),
         "collapse": collapse,
         "mapping": mapping,
+        "position_priors": {"n_keyframes": len(priors), "std_mm": float(conf["em_prior_std_mm"]),
+                            "videos": sorted({v for n, v in zip(names, videos) if n in priors})},
         "per_video_registered": {v: float(np.mean([n in registered for n, vv in zip(names, videos) if vv == v]))
                                  for v in dict.fromkeys(videos)},
         "retrieval": "vlad" if describe is None else "netvlad",
@@ -451,13 +516,35 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     return summary
 
 
+def position_priors(keyframes: list[Keyframe], videos: list[str],
+                    em_tracks: dict[str, Path]) -> dict[str, np.ndarray]:
+    """Keyframe name -> (3,) EM sensor position (tracker frame, mm) at the keyframe's source
+    frame, for the keyframes of the videos in ``em_tracks`` (video id -> EM TSV). A keyframe
+    whose frame the track lacks gets none."""
+    out: dict[str, np.ndarray] = {}
+    for video, path in em_tracks.items():
+        try:
+            frame, pos = read_em_track(path)
+        except (OSError, ValueError) as e:
+            raise ReconstructionError(f"{path}: cannot read the EM track of {video}: {e}") from e
+        at = dict(zip(frame.tolist(), pos))
+        for k, v in zip(keyframes, videos):
+            if v == video and k.frame in at:
+                out[k.name] = np.asarray(at[k.frame], float)
+    return out
+
+
 def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[int, int]],
                     camera: Camera, frames_root: Path, ftype: str, matcher, conf: dict,
-                    workers: int) -> tuple[dict[str, int], int]:
+                    workers: int, priors: dict[str, np.ndarray] | None = None,
+                    loops: set[tuple[int, int]] = frozenset()) -> tuple[dict[str, int], int]:
     """A fresh COLMAP database at ``db_path``: one camera with the calibrated OPENCV
     parameters, one image per keyframe with its keypoints and descriptors, and for each pair
     (indices into ``keyframes``) its matches and, where verified, its two-view geometry.
-    Returns (image id per keyframe name, number of verified pairs)."""
+    ``priors``: keyframe name -> (3,) position prior (mm, Cartesian) with an isotropic
+    covariance of ``em_prior_std_mm`` squared. A pair in ``loops`` is verified only with at
+    least ``retrieval_min_inliers`` inliers (the others: ``min_inliers``). Returns (image id per
+    keyframe name, number of verified pairs)."""
     import pycolmap
 
     db_path.unlink(missing_ok=True)
@@ -472,6 +559,14 @@ def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[
     missing = [n for n in names if n not in ids]
     if missing:
         raise ReconstructionError(f"COLMAP did not import {len(missing)} images, e.g. {missing[0]}")
+    cov = np.eye(3) * float(conf["em_prior_std_mm"]) ** 2
+    camera_ids = {img.image_id: img.camera_id for img in db.read_all_images()}
+    for name, pos in (priors or {}).items():
+        data = pycolmap.data_t(sensor_id=pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA,
+                                                           id=camera_ids[ids[name]]), id=ids[name])
+        db.write_pose_prior(pycolmap.PosePrior(
+            corr_data_id=data, position=pos, position_covariance=cov,
+            coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
     for name, _, f, *_ in keyframes:
         kp = np.concatenate([f.keypoints + 0.5, f.scales[:, None], np.zeros((len(f), 1), np.float32)],
                             axis=1).astype(np.float32)
@@ -486,7 +581,7 @@ def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[
             id1, id2 = ids[names[i]], ids[names[j]]
             db.write_matches(id1, id2, m.astype(np.uint32))
             inl, E, R_rel, t_rel = geometry
-            if inl.sum() >= conf["min_inliers"]:
+            if inl.sum() >= conf["retrieval_min_inliers" if (i, j) in loops else "min_inliers"]:
                 db.write_two_view_geometry(id1, id2, pycolmap.TwoViewGeometry(
                     config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
                     cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(R_rel), t_rel),
@@ -623,7 +718,13 @@ def map_database(db_path: Path, image_root: Path, work: Path, conf: dict,
     models = _map(pycolmap, db_path, image_root, work, conf, image_names=mapped)
     if not models:
         return None, 0, None
-    best = max(models.values(), key=lambda r: r.num_reg_images())
+    ranked = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    best, merged = ranked[0], {"n_models": 0, "n_images": 0}
+    if conf["em_position_priors"] and len(ranked) > 1:
+        merged = merge_prior_aligned(ranked, read_position_priors(db_path),
+                                     3.0 * float(conf["em_prior_std_mm"]))
+    if report is not None:
+        report["merged"] = merged
     best, collapse = recover_collapse(best, db_path, image_root, work, conf, image_names=mapped)
     if mapped is None:
         return best, len(models), collapse
@@ -637,12 +738,84 @@ def map_database(db_path: Path, image_root: Path, work: Path, conf: dict,
     return best, len(models), collapse
 
 
+def read_position_priors(db_path: Path) -> dict[int, np.ndarray]:
+    """Image id -> (3,) position prior (mm) of the database's images that have one."""
+    import pycolmap
+
+    database = pycolmap.Database.open(str(db_path))
+    try:
+        return {int(p.corr_data_id.id): np.asarray(p.position, float)
+                for p in database.read_all_pose_priors() if p.has_position()}
+    finally:
+        database.close()
+
+
+def prior_residuals(rec, priors: dict[int, np.ndarray]) -> np.ndarray:
+    """(k,) distances (mm) of the registered images' camera centres in ``rec`` from their
+    position priors, for the k registered images that have one."""
+    return np.array([np.linalg.norm(np.asarray(img.projection_center()) - priors[iid])
+                     for iid, img in rec.images.items() if img.has_pose and iid in priors])
+
+
+def merge_prior_aligned(models: list, priors: dict[int, np.ndarray], max_median_mm: float,
+                        min_images: int = 10) -> dict:
+    """Merge into ``models[0]`` (in place) the other models of the same database that the
+    mapper aligned to the position priors as well: the incremental mapper starts a new model
+    where the views stop connecting (a stretch that only weak, unverified-looking loop pairs
+    would join), and with priors every model holding EM-tracked keyframes comes out in the
+    tracker's frame, so they need no joining transform. A model counts as aligned when at
+    least ``min_images`` of its registered images have priors and their median distance from
+    them is at most ``max_median_mm``; ``models[0]`` itself must be, or nothing is merged.
+
+    The merged images keep their poses; the points whose whole track lies in them are added.
+    Returns ``{"n_models": merged models, "n_images": images added}``."""
+    import pycolmap
+
+    out = {"n_models": 0, "n_images": 0}
+
+    def aligned(rec) -> bool:
+        e = prior_residuals(rec, priors)
+        return len(e) >= min_images and float(np.median(e)) <= max_median_mm
+
+    best = models[0]
+    if not aligned(best):
+        return out
+    for other in models[1:]:
+        if not aligned(other):
+            continue
+        new = {iid for iid, img in other.images.items()
+               if img.has_pose and not (best.exists_image(iid) and best.images[iid].has_pose)}
+        for iid in sorted(new):
+            src = other.images[iid]
+            if best.exists_image(iid):
+                img = best.images[iid]
+                img.frame.set_cam_from_world(img.camera_id, src.cam_from_world())
+                best.register_frame(img.frame_id)
+            else:           # one frame per image here (frame id = image id, as imported)
+                best.add_image_with_trivial_frame(pycolmap.Image(
+                    name=src.name, camera_id=src.camera_id, image_id=iid,
+                    points2D=pycolmap.Point2DList([pycolmap.Point2D(p.xy) for p in src.points2D])),
+                    src.cam_from_world())
+        for p in other.points3D.values():
+            if all(el.image_id in new for el in p.track.elements):
+                best.add_point3D(p.xyz, p.track, p.color)
+        out["n_models"] += 1
+        out["n_images"] += len(new)
+    if out["n_models"]:
+        best.update_point_3d_errors()
+        log.info("merged %d more model(s) aligned to the position priors into the largest: "
+                 "%d images added (%d registered)", out["n_models"], out["n_images"], best.num_reg_images())
+    return out
+
+
 def localize_unmapped(rec, db_path: Path, conf: dict) -> int:
     """Register the database's unregistered images into ``rec`` (in place) by COLMAP's PnP on
     the model's points (``IncrementalMapper.register_next_image``: RANSAC with the configured
     ``abs_pose_min_inliers`` / ``abs_pose_min_inlier_ratio``, then a pose refinement with the
     intrinsics fixed); each registered image's inliers join the points' tracks. Neither the
-    points nor the mapped images move, and no point is added. Returns the number registered.
+    points nor the mapped images move. With ``conf['triangulate_unmapped']`` the registered
+    images' other matches are then triangulated into new points (COLMAP's triangulator and
+    point filter). Returns the number registered.
 
     The images are tried in name order (video, then frame); an image whose matched images are
     not registered finds no 2D-3D correspondences and stays out."""
@@ -686,9 +859,25 @@ def localize_unmapped(rec, db_path: Path, conf: dict) -> int:
             rec.deregister_frame(img.frame_id)
             n_dropped += 1
     rec.update_point_3d_errors()
+    n_new_points = 0
+    if conf["triangulate_unmapped"]:
+        # the unmapped keyframes' own matches among themselves and to the mapped ones become
+        # points too (the model's wall coverage and the queries' 2D-3D matches need them); the
+        # mapper's filter then drops those that reproject badly or are seen at a small angle
+        n_before = int(rec.num_points3D())
+        mapper.begin_reconstruction(rec)
+        tri_opts = opts.get_triangulation()
+        for iid in new:
+            if rec.images[iid].has_pose:
+                mapper.triangulate_image(tri_opts, iid)
+        mapper.filter_points(mapper_opts)
+        mapper.end_reconstruction(False)
+        rec.update_point_3d_errors()
+        n_new_points = int(rec.num_points3D()) - n_before
     log.info("registered %d of %d unmapped keyframes into the model by PnP (%d observations "
-             "within %.0f px; %d images left with too few dropped again), %.0f s", len(new) - n_dropped,
-             len(todo), n_obs, bound, n_dropped, time.perf_counter() - t)
+             "within %.0f px; %d images left with too few dropped again; %d points triangulated), "
+             "%.0f s", len(new) - n_dropped, len(todo), n_obs, bound, n_dropped, n_new_points,
+             time.perf_counter() - t)
     return len(new) - n_dropped
 
 
@@ -802,6 +991,13 @@ def _map(pycolmap, db_path: Path, image_root: Path, out: Path, conf: dict,
     opts = _incremental_options(pycolmap, conf)
     if image_names is not None:
         opts.image_names = list(image_names)
+    database = pycolmap.Database.open(str(db_path))
+    try:
+        # the database's position priors (em_position_priors) hold the global bundle adjustments
+        opts.use_prior_position = bool(conf["em_position_priors"]) and database.num_pose_priors() >= 3
+    finally:
+        database.close()
+    opts.use_robust_loss_on_prior_position = bool(conf["em_prior_robust_loss"])
     return pycolmap.incremental_mapping(db_path, image_root, out, opts, input_path=input_path or "")
 
 
@@ -826,9 +1022,12 @@ def _incremental_options(pycolmap, conf: dict):
 
 
 def main(videos: list[str], tables: list[str], masks: list[str], image_dirs: list[str],
-         intrinsics: str, frames_root: str, out_dir: str, conf: dict, threads: int = 1) -> dict:
-    """Workflow entry: the frames stage's outputs of each reference video -> the model."""
+         intrinsics: str, frames_root: str, out_dir: str, conf: dict, threads: int = 1,
+         em_tracks: dict[str, str] | None = None) -> dict:
+    """Workflow entry: the frames stage's outputs of each reference video (and the EM tracks
+    of the EM-tracked ones, video id -> TSV) -> the model."""
     cv2.setNumThreads(threads)
     sets = [FrameSet(v, Path(d), Path(t), Path(m)) for v, t, m, d in zip(videos, tables, masks, image_dirs)]
     return reconstruct(sets, Camera.load(intrinsics), Path(frames_root), Path(out_dir),
-                       dict(conf, num_threads=threads))
+                       dict(conf, num_threads=threads),
+                       em_tracks={v: Path(p) for v, p in (em_tracks or {}).items()})

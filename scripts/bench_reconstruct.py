@@ -34,6 +34,8 @@ def main(argv=None) -> int:
                     help="intrinsics JSON (default: the only one under RESULTS/calibration/)")
     ap.add_argument("--conf", default=None, help="JSON object of reconstruct overrides")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-em", action="store_true",
+                    help="pass no EM track (by default the sheet's em_path of each reference video)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
 
@@ -52,10 +54,15 @@ def main(argv=None) -> int:
     if missing:
         print(f"{frames}: no frames of {', '.join(missing)} (run the frames stage first)", file=sys.stderr)
         return 1
+    # the EM-tracked reference videos' tracks, as the workflow passes them (position priors)
+    em = {r["video_id"]: str(args.videos.parent / r["em_path"]) for r in rows
+          if r["video_id"] in videos and r.get("em_path")}
+    if args.no_em:
+        em = {}
     s = reconstruct_main(videos, [str(frames / v / "frames.parquet") for v in videos],
                          [str(frames / v / "mask.png") for v in videos], [str(frames / v / "images") for v in videos],
                          str(intrinsics), str(frames), str(args.out),
-                         json.loads(args.conf) if args.conf else {}, threads=args.threads)
+                         json.loads(args.conf) if args.conf else {}, threads=args.threads, em_tracks=em)
     t = s["timings_s"]
     total = sum(t.values())
     print(f"{args.phantom}: {s['n_frames']} frames, {s['n_keyframes']} keyframes, {s['n_pairs']} pairs "

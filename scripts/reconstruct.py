@@ -16,4 +16,5 @@ run_logged(
     out_dir=snakemake.output.model.rsplit("/", 1)[0],  # noqa: F821
     conf=snakemake.params.conf,  # noqa: F821
     threads=snakemake.threads,  # noqa: F821
+    em_tracks=snakemake.params.em,  # noqa: F821
 )

@@ -296,7 +296,7 @@ def few_registered(tmp_path_factory):
         with pytest.raises(ReconstructionError) as info:
             reconstruct([fs], Camera.endoscope(112, 104), root / "frames", root / "ref",
                         {"min_flow_px": 0.0, "retrieval_k": 0, "vocabulary_size": 8,
-                         "num_threads": 1})
+                         "mapping_stride": 1, "num_threads": 1})   # the stand-in maps them all
     finally:
         mp.undo()
     n = pq.read_table(root / "ref" / "keyframes.parquet").num_rows

@@ -184,7 +184,10 @@ def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):
                     tmp_path / "frames" / name / "mask.png")
 
 
-TINY_REF_CONF = {"retrieval_k": 5, "min_flow_px": 0.0, "num_threads": 2}
+# every keyframe mapped (the strided default is tested against this model)
+TINY_REF_CONF = {"retrieval_k": 5, "min_flow_px": 0.0, "mapping_stride": 1, "num_threads": 2}
+# a strided mapping by the stride alone: no motion or overlap bound is reached
+BY_STRIDE = {"mapping_min_flow_px": 1e9, "mapping_min_matches": 0}
 
 
 @pytest.fixture(scope="module")
@@ -325,7 +328,7 @@ def test_keyframes_are_mapped_by_motion_or_at_most_every_nth(tiny_ref):
     ext = make_extractor({})
     flags = {}
     for flow in (0.0, 12.0, 1e9):
-        conf = make_conf(dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=flow))
+        conf = make_conf(dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=flow, mapping_min_matches=0))
         flags[flow] = np.array([k.mapped for k in select_keyframes(fs, ext, conf)])
     n = len(flags[0.0])
     assert flags[0.0].all()
@@ -333,6 +336,31 @@ def test_keyframes_are_mapped_by_motion_or_at_most_every_nth(tiny_ref):
     assert n / 3 < flags[12.0].sum() < n, flags[12.0].sum()
     runs = np.diff(np.flatnonzero(np.r_[True, flags[12.0], True]))
     assert runs.max() <= 3, runs
+
+
+def test_consecutive_mapped_keyframes_keep_their_overlap(tiny_ref):
+    """With an overlap bound between what keyframes 1 and 3 apart share (no motion bound): any
+    two consecutive mapped keyframes that are more than one apart share at least that many
+    matches, no more than ``mapping_stride`` apart; and the bound maps more keyframes than the
+    stride alone, fewer than all."""
+    from calyxcheck.reconstruction import make_conf, select_keyframes
+
+    root, _ = tiny_ref
+    ref = root / "frames" / "ref"
+    fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
+    ext = make_extractor({})
+    kf = select_keyframes(fs, ext, make_conf(dict(TINY_REF_CONF, mapping_stride=4, **BY_STRIDE)))
+    f = [k.features for k in kf]
+    near = np.median([len(match(f[i].descriptors, f[i + 1].descriptors)) for i in range(len(f) - 1)])
+    far = np.median([len(match(f[i].descriptors, f[i + 3].descriptors)) for i in range(len(f) - 3)])
+    bound = int(round((near + far) / 2))
+    conf = make_conf(dict(TINY_REF_CONF, mapping_stride=4, mapping_min_flow_px=1e9, mapping_min_matches=bound))
+    mapped = np.flatnonzero([k.mapped for k in select_keyframes(fs, ext, conf)])
+    assert mapped[0] == 0 and np.diff(mapped).max() <= 4, mapped
+    for a, b in zip(mapped[:-1], mapped[1:]):
+        if b - a > 1:
+            assert len(match(f[a].descriptors, f[b].descriptors)) >= bound, (a, b, bound)
+    assert len(range(0, len(kf), 4)) < len(mapped) < len(kf), (len(mapped), len(kf), bound)
 
 
 def test_a_strided_reference_localizes_the_unmapped_keyframes(world, tiny_ref, tmp_path):
@@ -347,7 +375,7 @@ def test_a_strided_reference_localizes_the_unmapped_keyframes(world, tiny_ref, t
     ref = root / "frames" / "ref"
     fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
     summary = reconstruct([fs], CAM, root / "frames", tmp_path / "ref",
-                          dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=1e9))
+                          dict(TINY_REF_CONF, mapping_stride=3, **BY_STRIDE))
     n = summary["n_keyframes"]
     assert n == full["n_keyframes"]
     assert summary["n_mapped_keyframes"] == len(range(0, n, 3))
@@ -396,7 +424,7 @@ def test_a_strided_mapping_that_falls_short_is_redone_with_every_keyframe(tiny_r
     ref = root / "frames" / "ref"
     fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
     summary = reconstruct([fs], CAM, root / "frames", tmp_path / "ref",
-                          dict(TINY_REF_CONF, mapping_stride=3, mapping_min_flow_px=1e9,
+                          dict(TINY_REF_CONF, mapping_stride=3, **BY_STRIDE,
                                incomplete_below_fraction=1.01, incomplete_remap_attempts=0))
     first = summary["strided_first"]
     assert first["n_mapped_keyframes"] == len(range(0, full["n_keyframes"], 3)), first
@@ -406,3 +434,120 @@ def test_a_strided_mapping_that_falls_short_is_redone_with_every_keyframe(tiny_r
     assert all(pq.read_table(tmp_path / "ref" / "keyframes.parquet")["mapped"].to_pylist())
     assert summary["registered_fraction"] >= 0.9, summary
     assert pycolmap.Reconstruction(tmp_path / "ref" / "sfm").num_reg_images() == summary["n_registered"]
+
+
+@pytest.fixture(scope="module")
+def tiny_ref_em(world, tiny_ref, tmp_path_factory):
+    """The tiny reference's frames mapped again with an EM track (tracker frame: a random rigid
+    motion of the CT, 0.5 mm noise, the sensor at the camera centre, as the generator writes
+    them) as position priors, and no loop pair accepted (retrieval_min_inliers out of reach):
+    (folder, summary, true sensor position per source frame (n, 3) mm)."""
+    from scipy.spatial.transform import Rotation
+
+    _, _, tr = world
+    root, _ = tiny_ref
+    out = tmp_path_factory.mktemp("tiny_ref_em")
+    ref = root / "frames" / "ref"
+    fs = FrameSet("ref", ref / "images", ref / "frames.parquet", ref / "mask.png")
+    rng = np.random.default_rng(5)
+    R_em, t_em = Rotation.random(random_state=5).as_matrix(), np.array([40.0, -120.0, -150.0])
+    true_pos = tr.position_mm @ R_em.T + t_em
+    noisy = true_pos + rng.normal(0, 0.5 / np.sqrt(3), true_pos.shape)
+    em = out / "ref_em.tsv"
+    em.write_text("frame\tt_s\tqw\tqx\tqy\tqz\ttx\tty\ttz\n" + "".join(
+        f"{i}\t{i / 30:.4f}\t1\t0\t0\t0\t{x:.5f}\t{y:.5f}\t{z:.5f}\n" for i, (x, y, z) in enumerate(noisy)))
+    summary = reconstruct([fs], CAM, root / "frames", out / "ref", dict(TINY_REF_CONF, retrieval_min_inliers=10**6),
+                          em_tracks={"ref": em})
+    return out / "ref", summary, true_pos
+
+
+def _centre_vs_track(rec, keyframes_parquet, true_pos) -> np.ndarray:
+    """Distances (mm) of the registered camera centres from the true sensor positions, no fit."""
+    kf = {r["name"]: r["frame"] for r in pq.read_table(keyframes_parquet).to_pylist()}
+    return np.array([np.linalg.norm(np.asarray(img.projection_center()) - true_pos[kf[img.name]])
+                     for img in rec.images.values() if img.has_pose])
+
+
+def test_em_position_priors_put_the_model_in_the_tracker_frame_at_mm_scale(world, tiny_ref, tiny_ref_em):
+    """With the EM track as position priors the model comes out in the tracker's frame in
+    millimetres: its camera centres within 0.5 mm (mean) of the true sensor positions with no
+    fit at all, as accurate in shape as without priors. Without the track the same frames give
+    a model at the mapper's own arbitrary scale (nowhere near)."""
+    import pycolmap
+
+    _, _, tr = world
+    root, plain = tiny_ref
+    ref, summary, true_pos = tiny_ref_em
+    assert summary["position_priors"]["n_keyframes"] == summary["n_keyframes"], summary["position_priors"]
+    assert summary["position_priors"]["videos"] == ["ref"]
+    assert plain["position_priors"]["n_keyframes"] == 0
+    assert summary["registered_fraction"] >= 0.9, summary
+    rec = pycolmap.Reconstruction(ref / "sfm")
+    with_priors = _centre_vs_track(rec, ref / "keyframes.parquet", true_pos)
+    assert np.mean(with_priors) < 0.5 and np.max(with_priors) < 1.5, (np.mean(with_priors), np.max(with_priors))
+    without = _centre_vs_track(pycolmap.Reconstruction(root / "ref" / "sfm"), root / "ref" / "keyframes.parquet",
+                               true_pos)
+    assert np.mean(without) > 20.0, np.mean(without)
+    err = _centre_errors(rec, ref / "keyframes.parquet", tr)
+    assert np.mean(err) < 0.3 and np.max(err) < 1.0, (np.mean(err), np.max(err))
+
+
+def test_loop_pairs_are_held_to_their_own_inlier_bound(tiny_ref, tiny_ref_em):
+    """The same keyframes and pairs: with retrieval_min_inliers out of reach no loop pair (a
+    retrieval pair beyond the sequential neighbours) is verified, while the sequential pairs
+    verify as before; with the default bound loop pairs of this slow stretch verify too."""
+    import pycolmap
+
+    def verified(db_path):
+        kf = pq.read_table(db_path.parent / "keyframes.parquet").to_pylist()
+        pos = {r["image_id"]: k for k, r in enumerate(kf)}
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            pairs = [pycolmap.pair_id_to_image_pair(p) for p in db.read_two_view_geometries()[0]]
+        finally:
+            db.close()
+        gaps = np.array([abs(pos[a] - pos[b]) for a, b in pairs])
+        return int((gaps <= 6).sum()), int((gaps > 6).sum())   # sequential_overlap: 6
+
+    root, _ = tiny_ref
+    seq_plain, loops_plain = verified(root / "ref" / "database.db")
+    seq_em, loops_em = verified(tiny_ref_em[0] / "database.db")
+    assert loops_plain > 0 and loops_em == 0, (loops_plain, loops_em)
+    assert seq_em == seq_plain > 0, (seq_em, seq_plain)
+
+
+def test_models_aligned_to_the_priors_are_merged(tiny_ref_em, tmp_path):
+    """The prior-aligned model cut in two (the second half of its images deregistered from one
+    copy, the first half from another, as the mapper leaves a stretch that no verified pair
+    joins): merged, every image is back where it was and the points of the second half are
+    back; a copy moved 20 mm off its priors is not merged."""
+    import pycolmap
+
+    from calyxcheck.reconstruction import merge_prior_aligned, read_position_priors
+
+    ref, _, _ = tiny_ref_em
+    priors = read_position_priors(ref / "database.db")
+    whole = pycolmap.Reconstruction(ref / "sfm")
+    reg = sorted(iid for iid, img in whole.images.items() if img.has_pose)
+    first, second = reg[: len(reg) // 2], reg[len(reg) // 2:]
+
+    def part(keep):
+        rec = pycolmap.Reconstruction(ref / "sfm")
+        for iid in reg:
+            if iid not in keep:
+                rec.deregister_frame(rec.images[iid].frame_id)
+        for pid in [pid for pid, p in rec.points3D.items() if p.track.length() < 2]:
+            rec.delete_point3D(pid)
+        return rec
+
+    a, b = part(set(first)), part(set(second))
+    n_points_b = b.num_points3D()
+    moved = part(set(second))
+    moved.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(), np.array([20.0, 0.0, 0.0])))
+    assert merge_prior_aligned([a, moved], priors, 3.0) == {"n_models": 0, "n_images": 0}
+    assert merge_prior_aligned([a, b], priors, 3.0) == {"n_models": 1, "n_images": len(second)}
+    assert sorted(iid for iid, img in a.images.items() if img.has_pose) == reg
+    for iid in reg:
+        assert np.allclose(a.images[iid].projection_center(), whole.images[iid].projection_center(), atol=1e-6)
+    assert a.num_points3D() >= n_points_b, (a.num_points3D(), n_points_b)
+    assert a.compute_mean_reprojection_error() < 1.0

@@ -11,6 +11,8 @@ rule reconstruct:
         masks=reference_masks,
         images=reference_image_dirs,
         intrinsics=reference_intrinsics,
+        # the EM-tracked reference videos' tracks: position priors for the mapper
+        em=reference_em_tracks,
     output:
         model=directory(f"{RESULTS}/reference/{{phantom}}/sfm"),
         database=f"{RESULTS}/reference/{{phantom}}/database.db",
@@ -24,6 +26,7 @@ rule reconstruct:
         videos=reference_videos,
         frames_root=f"{RESULTS}/frames",
         conf=config["reconstruct"],
+        em=reference_em_track_map,
     threads: 2
     resources:
         mem_mb=6000,

@@ -295,27 +295,31 @@ properties:
         default: 12
       mapping_stride:
         description: >-
-          1 maps every keyframe. n > 1 maps only some: a keyframe is mapped when the median
-          image motion of its matches to the last mapped keyframe of its video reaches
-          mapping_min_flow_px, or n keyframes after the last mapped one. The sequential and
-          retrieval pairs are formed among the mapped keyframes; every other keyframe is paired
-          with localize_neighbours mapped keyframes on each side and registered into the model
-          by PnP afterwards, without bundle adjustment. Mapping time grows faster than the
-          number of images: this is the lever for long, slow reference videos, where nearly
-          every frame is a keyframe (4 on the slow 320 px paper videos, seeds 0-2: stage 1
-          3.6-3.8x faster, cameras 0.14-0.17 mm from the truth against 0.09-0.12). On the faster demo
-          videos the mapped keyframes fell apart, and reconstruct then maps every keyframe
-          after all (incomplete_below_fraction), so the default stays 1.
+          1 maps every keyframe. n > 1 maps only some, at most n keyframes apart and closer
+          where the view changes fast (mapping_min_matches). The sequential and retrieval pairs
+          are formed among the mapped keyframes; every other keyframe is paired with
+          localize_neighbours mapped keyframes on each side, registered into the model by PnP
+          afterwards, without bundle adjustment, and its matches triangulated
+          (triangulate_unmapped). Mapping time grows faster than the number of images.
         type: integer
         minimum: 1
-        default: 1
+        default: 4
+      mapping_min_matches:
+        description: >-
+          With mapping_stride > 1, a keyframe stays unmapped only while it shares at least this
+          many matches (nearest neighbours passing the ratio test) with the last mapped
+          keyframe of its video; where the next keyframe would share fewer, the one before it
+          is mapped, so consecutive mapped keyframes keep their overlap.
+        type: integer
+        minimum: 0
+        default: 80
       mapping_min_flow_px:
         description: >-
-          With mapping_stride > 1, a keyframe is mapped when the median motion of its matches
-          to the last mapped keyframe reaches this many pixels.
-        type: number
+          With mapping_stride > 1, also map where the median motion of the matches to the last
+          mapped keyframe would reach this many pixels; null: no motion bound.
+        type: [number, "null"]
         minimum: 0
-        default: 30.0
+        default: null
       localize_neighbours:
         description: >-
           With mapping_stride > 1, an unmapped keyframe is paired with this many mapped
@@ -323,6 +327,14 @@ properties:
         type: integer
         minimum: 1
         default: 2
+      triangulate_unmapped:
+        description: >-
+          With mapping_stride > 1: once the unmapped keyframes are registered by PnP, their
+          matches to the mapped keyframes are triangulated into new points (COLMAP's
+          triangulator, then its reprojection and angle filter), for the model's wall coverage
+          and the queries' 2D-3D matches.
+        type: boolean
+        default: true
       vocabulary_size:
         description: Visual words of the VLAD vocabulary trained on the phantom's keyframes.
         type: integer
@@ -356,6 +368,16 @@ properties:
         type: integer
         minimum: 5
         default: 15
+      retrieval_min_inliers:
+        description: >-
+          Two-view inliers for a verified retrieval pair that is not a sequential neighbour
+          (a loop closure between distant frames). A look-alike place elsewhere in the phantom
+          verifies with few inliers and can misplace a whole stretch of the model; where the
+          loop pairs that remain do not join a stretch, the mapper starts a new model, which
+          the EM position priors put in place (em_position_priors).
+        type: integer
+        minimum: 5
+        default: 30
       ransac_px:
         description: Essential-matrix RANSAC threshold (px) of the two-view verification.
         type: number
@@ -457,6 +479,20 @@ properties:
         type: integer
         minimum: 0
         default: 1
+      em_position_priors:
+        description: >-
+          The EM-tracked reference videos' sensor positions (the sample sheet's em_path) are
+          the mapper's position priors (COLMAP pose priors, robust loss): its global bundle
+          adjustments hold those keyframes to the track, which fixes the model's scale, and the
+          model comes out in the tracker's frame in mm. Without an EM-tracked reference video
+          this does nothing.
+        type: boolean
+        default: true
+      em_prior_std_mm:
+        description: Standard deviation of a position prior, per axis (mm).
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
       seed:
         description: Seed of the vocabulary and the mapper.
         type: integer
