@@ -260,23 +260,25 @@ def _overlaps(ref: Features, f: Features, conf: dict) -> bool:
     """Whether the keyframe ``f`` is close enough to the mapped keyframe ``ref`` to be left out
     of the mapping: they share at least ``mapping_min_matches`` matches (and at least 30), whose
     median image motion stays below ``mapping_min_flow_px`` (None: any motion)."""
-    m = match(ref.descriptors, f.descriptors)
-    if len(m) < max(30, int(conf["mapping_min_matches"])):
-        return False
-    if conf["mapping_min_flow_px"] is None:
-        return True
-    flow = np.linalg.norm(ref.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
-    return float(np.median(flow)) < conf["mapping_min_flow_px"]
+    n, flow = _matches_and_motion(ref, f)
+    bound = conf["mapping_min_flow_px"]
+    return n >= max(30, int(conf["mapping_min_matches"])) and (bound is None or flow < bound)
 
 
 def _moved(ref: Features, f: Features, min_flow_px: float) -> bool:
     """Whether the median image motion of ``f``'s matches to ``ref`` reaches ``min_flow_px``
     -- or they share fewer than 30 matches."""
+    n, flow = _matches_and_motion(ref, f)
+    return n < 30 or flow >= min_flow_px
+
+
+def _matches_and_motion(ref: Features, f: Features) -> tuple[int, float]:
+    """Number of matches between two keyframes, and their median image motion (px; inf when
+    there are none)."""
     m = match(ref.descriptors, f.descriptors)
-    if len(m) < 30:
-        return True
-    flow = np.linalg.norm(ref.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)
-    return float(np.median(flow)) >= min_flow_px
+    if not len(m):
+        return 0, float("inf")
+    return len(m), float(np.median(np.linalg.norm(ref.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)))
 
 
 def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[int, int]]:
