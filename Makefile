@@ -11,10 +11,11 @@ CORES    ?= 2
 # pytest-xdist workers for make test (each test's own Snakemake runs use up to 2 cores)
 TEST_WORKERS ?= 2
 DEMO_DIR ?= data/demo
+BENCH_DIR ?= bench
 DEMO_OUT ?= results/demo
 SEED     ?= 7
 
-.PHONY: demo test setup system-deps browser lint clean-demo
+.PHONY: demo test bench setup system-deps browser lint clean-demo
 
 setup: $(STAMP)
 
@@ -77,6 +78,11 @@ demo: $(STAMP) system-deps $(DEMO_DIR)/config.yaml
 
 test: $(STAMP) system-deps browser
 	$(BIN)/pytest -q --durations=12 -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+
+# the benchmark (not CI): the demo seed's cohort in $(BENCH_DIR)/, the whole workflow, per-step
+# seconds, frames/s and peak RSS, stage 2 again in process (median of 3), accuracy -> bench.json
+bench: $(STAMP) system-deps
+	$(BIN)/python scripts/bench.py --out $(BENCH_DIR) --seed $(SEED) --cores $(CORES) --json bench.json
 
 lint: $(STAMP)
 	$(BIN)/snakemake --lint --configfile $(DEMO_DIR)/config.yaml
