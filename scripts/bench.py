@@ -72,7 +72,7 @@ def workflow_figures(data: Path, results: Path) -> dict:
                  if (results / "frames" / v / "frames.parquet").is_file()}
     steps = {}
     for rule, jobs in bench.items():
-        if rule in STAGE1 or rule == "mesh":
+        if rule in STAGE1:
             n = sum(frames_of.get(v, 0) for p in jobs for v in refs.get(p, []))
         elif rule in ("frames", *STAGE2):
             n = sum(frames_of.get(v, 0) for v in jobs)

@@ -12,8 +12,9 @@ the issue's measure); with ``--json`` also writes the rows.
     .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo] [--trainees 0]
 
 A seed's folders are kept (``OUT/seed-N/data``, ``OUT/seed-N/results``) and a finished seed is
-not recomputed, so the script can be stopped and restarted. The demo preset takes ~40 min per
-seed on two cores (~27 min with ``--trainees 0``: 5-6 min to render, 22-25 min of stage 1), the tiny preset ~15 min.
+not recomputed, so the script can be stopped and restarted. With ``--trainees 0`` a demo seed
+takes ~15 min on two cores with the stage-1 defaults of issue 30 (5-9 min to render, 4-5 min of
+stage 1 per phantom, more where ``register`` maps a database again).
 """
 
 from __future__ import annotations
