@@ -863,9 +863,10 @@ def localize_unmapped(rec, db_path: Path, conf: dict) -> int:
     rec.update_point_3d_errors()
     n_new_points = 0
     if conf["triangulate_unmapped"]:
-        # the unmapped keyframes' own matches among themselves and to the mapped ones become
-        # points too (the model's wall coverage and the queries' 2D-3D matches need them); the
-        # mapper's filter then drops those that reproject badly or are seen at a small angle
+        # the unmapped keyframes' matches to their mapped neighbours that no point holds yet
+        # become points too (the model's wall coverage and the queries' 2D-3D matches need
+        # them); the mapper's filter then drops those that reproject badly or are seen at a
+        # small angle
         n_before = int(rec.num_points3D())
         mapper.begin_reconstruction(rec)
         tri_opts = opts.get_triangulation()
