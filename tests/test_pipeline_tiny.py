@@ -55,6 +55,9 @@ def test_reference_model_is_accurate(run):
     why = {k: rec.get(k) for k in ("n_registered", "n_models", "mapping", "collapse", "per_video_registered")}
     why["piecewise"] = {k: reg.get("piecewise", {}).get(k) for k in ("n_runs", "n_breaks", "n_spikes", "n_groups")}
     why["remap"] = reg.get("remap")
+    # the rule hands the EM-tracked reference's track to the mapper as position priors
+    assert rec["position_priors"]["videos"] == ["phantom-A_ref1"], rec["position_priors"]
+    assert rec["position_priors"]["n_keyframes"] >= 0.4 * rec["n_keyframes"], rec["position_priors"]
     assert acc["registered_fraction"] >= 0.9, (acc, why)
     assert acc["reprojection_px"] <= 1.0, acc
     assert acc["chamfer_mean_mm"] <= 0.5, acc
