@@ -891,8 +891,9 @@ def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_key
     (at most ``incomplete_remap_attempts`` more mappings) -> ``(model or None, number of
     models, collapse summary, mapping summary)``, for the model holding the most keyframes.
 
-    The mapping summary: ``seeds`` tried, ``n_registered`` per seed, the ``seed`` kept, and
-    with ``mapped`` (a strided mapping) ``strided``: :func:`map_database`'s report for it.
+    The mapping summary: ``seeds`` tried, ``n_registered`` per seed, the ``seed`` kept,
+    ``merged`` (:func:`merge_prior_aligned`'s count for it), and with ``mapped`` (a strided
+    mapping) ``strided``: :func:`map_database`'s report for it.
     (``register``'s new mappings start after the last seed tried.)"""
     tried, n_reg, best, kept = [], [], (None, 0, None), None
     for k in range(int(conf["incomplete_remap_attempts"]) + 1):
@@ -914,6 +915,9 @@ def _map_complete(db_path: Path, image_root: Path, work: Path, conf: dict, n_key
         if max(n_reg) >= conf["incomplete_below_fraction"] * n_keyframes:
             break
     summary = {"seeds": tried, "n_registered": n_reg, "seed": kept}
+    if kept is not None:
+        # models the position priors placed and that were merged into the largest
+        summary["merged"] = strided.pop("merged", {"n_models": 0, "n_images": 0})
     if mapped is not None and kept is not None:
         summary["strided"] = strided
     return (*best, summary)
