@@ -76,7 +76,11 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
     from calyxcheck.registration import RegistrationError
 
     ref = run / "reference" / "phantom-A"
-    checks = _json(ref / "registration.json")["checks"]
+    registration = _json(ref / "registration.json")
+    checks = registration["checks"]
+    # the model the run accepted: reconstruct's, or (where register refused that one and mapped
+    # the database again; 2-thread mapping does not repeat exactly) the new one, as registered
+    model = ref / ("sfm" if registration.get("remap") is None else "sfm_ct")
     assert checks["inconsistent_fraction"] <= 0.3, checks
     assert checks["em"]["phantom-A_ref1"]["mean_mm"] <= 1.5, checks
     assert checks["em"]["phantom-A_ref1"]["outlier_fraction"] <= 0.02, checks
@@ -89,7 +93,7 @@ def test_register_refuses_a_model_its_em_track_contradicts(run, tmp_path):
     bad = tmp_path / "phantom-A_ref1.tsv"
     bad.write_text("\n".join("\t".join(r) for r in [head, *rows]) + "\n")
     with pytest.raises(RegistrationError) as info:
-        register_main(str(ref / "sfm"), str(ref / "ct_mesh.ply"), str(tmp_path / "r.json"),
+        register_main(str(model), str(ref / "ct_mesh.ply"), str(tmp_path / "r.json"),
                       str(tmp_path / "sfm_ct"), {}, keyframes=str(ref / "keyframes.parquet"),
                       em_tracks={"phantom-A_ref1": str(bad)})
     text = str(info.value)
@@ -154,7 +158,9 @@ def test_register_and_accuracy_commands_reproduce_the_workflow(run, tmp_path):
     gt = [f"--gt={v}={data / 'ground_truth' / 'poses' / f'{v}.parquet'}" for v in ("phantom-A_ref1", "phantom-A_ref2")]
     cli = [str(Path(sys.executable).parent / "calyxcheck")]
     out = tmp_path / "registered"
-    for argv in (["register", str(ref), "--mesh", str(ref / "ct_mesh.ply"), "--em", em, "--out", str(out)],
+    # where the rule refused reconstruct's model and mapped the database again, so may the command
+    remap = [] if _json(ref / "registration.json").get("remap") is None else ["--frames", str(run / "frames")]
+    for argv in (["register", str(ref), "--mesh", str(ref / "ct_mesh.ply"), "--em", em, "--out", str(out), *remap],
                  ["accuracy", str(ref), "--mesh", str(ref / "ct_mesh.ply"), "--em", em, *gt,
                   "--registered", str(out)]):
         proc = subprocess.run(cli + argv, capture_output=True, text=True, timeout=900, check=False)
