@@ -55,10 +55,8 @@ def main(argv=None) -> int:
         print(f"{frames}: no frames of {', '.join(missing)} (run the frames stage first)", file=sys.stderr)
         return 1
     # the EM-tracked reference videos' tracks, as the workflow passes them (position priors)
-    em = {r["video_id"]: str(args.videos.parent / r["em_path"]) for r in rows
-          if r["video_id"] in videos and r.get("em_path")}
-    if args.no_em:
-        em = {}
+    em = {} if args.no_em else {r["video_id"]: str(args.videos.parent / r["em_path"]) for r in rows
+                                if r["video_id"] in videos and r.get("em_path")}
     s = reconstruct_main(videos, [str(frames / v / "frames.parquet") for v in videos],
                          [str(frames / v / "mask.png") for v in videos], [str(frames / v / "images") for v in videos],
                          str(intrinsics), str(frames), str(args.out),
