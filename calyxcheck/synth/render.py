@@ -29,12 +29,32 @@ MAX_SUBFRAMES = 16
 
 @dataclass
 class Frame:
-    """One rendered image and what the renderer knows about it."""
+    """One rendered image and what the renderer knows about it.
+
+    The depth and hit images are built on first use from the field-stop pixels' values: the
+    video writer needs only ``image``, and filling two more full images per frame cost 7 % of
+    the render.
+    """
 
     image: np.ndarray        # (h, w, 3) uint8 BGR
-    depth_mm: np.ndarray     # (h, w) float32 distance along the ray to the first hit; inf: none
-    hit_mm: np.ndarray       # (h, w, 3) float32 first-hit points in world mm (NaN: none)
     n_subframes: int
+    mask: np.ndarray         # (h, w) bool: pixels inside the field stop
+    depth: np.ndarray        # (k,) float32 per field-stop pixel (row-major), inf: no hit
+    hits: np.ndarray         # (k, 3) float32 per field-stop pixel, NaN: no hit
+
+    @property
+    def depth_mm(self) -> np.ndarray:
+        """(h, w) float32 distance along the ray to the first hit, mm; inf: none."""
+        out = np.full(self.mask.shape, np.inf, np.float32)
+        out[self.mask] = self.depth
+        return out
+
+    @property
+    def hit_mm(self) -> np.ndarray:
+        """(h, w, 3) float32 first-hit points in world mm; NaN: none."""
+        out = np.full((*self.mask.shape, 3), np.nan, np.float32)
+        out[self.mask] = self.hits
+        return out
 
 
 class Scene:
@@ -65,12 +85,24 @@ class Scene:
         TriangleMesh(self._embree, np.asarray(self.mesh.vertices, np.float32),
                      self.faces.astype(np.int32))
         self._ray_cache: dict[Camera, tuple[np.ndarray, np.ndarray]] = {}
+        self._pix_cache: dict[Camera, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def _camera_rays(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
         if camera not in self._ray_cache:
             mask = camera.field_mask()
             self._ray_cache[camera] = (mask, camera.pixel_rays()[mask])
         return self._ray_cache[camera]
+
+    def _field_pixels(self, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row-major flat indices (k,) of the field-stop pixels and their x, y (k,).
+
+        Gathers and scatters by these indices are several times faster than boolean-mask
+        indexing, which the renderer does a few times per frame."""
+        if camera not in self._pix_cache:
+            mask, _ = self._camera_rays(camera)
+            idx = np.flatnonzero(mask)
+            self._pix_cache[camera] = (idx, idx % mask.shape[1], idx // mask.shape[1])
+        return self._pix_cache[camera]
 
     def cast(self, camera: Camera, R: np.ndarray, t: np.ndarray):
         """First hits of the pixel rays inside the field stop.
@@ -148,7 +180,7 @@ def blur_length_px(camera: Camera, hits: np.ndarray, R_prev, t_prev, R, t) -> fl
     return float(np.percentile(m, 90)) if len(m) else 0.0
 
 
-def _flow_blur(camera: Camera, mask: np.ndarray, rgb: np.ndarray, hits: np.ndarray,
+def _flow_blur(camera: Camera, mask: np.ndarray, pix: tuple, rgb: np.ndarray, hits: np.ndarray,
                R0, t0, n_sub: int) -> np.ndarray:
     """Mean of ``n_sub`` sub-frame images along the motion from pose 0 to the frame's pose.
 
@@ -161,23 +193,22 @@ def _flow_blur(camera: Camera, mask: np.ndarray, rgb: np.ndarray, hits: np.ndarr
     import cv2
 
     h, w = mask.shape
+    idx, xx, yy = pix               # Scene._field_pixels: the field stop's flat indices, x, y
     img = np.zeros((h, w, 3), np.float32)
-    img[mask] = rgb
-    yy, xx = np.nonzero(mask)
+    img.reshape(-1, 3)[idx] = rgb
     ok = np.isfinite(hits[:, 0])
     uv = np.full((len(hits), 2), np.nan)
     uv[ok] = camera.project(hits[ok].astype(np.float64) @ R0.T + t0)
     flow = np.where(np.isfinite(uv), uv - np.stack([xx, yy], axis=1), 0.0).astype(np.float32)
-    grid_x = np.tile(np.arange(w, dtype=np.float32), (h, 1))
-    grid_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
+    flow_img = np.zeros((h, w, 2), np.float32)    # zero outside the field stop: no motion
+    flow_img.reshape(-1, 2)[idx] = flow
+    grid = np.stack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)), -1)
     acc = img.copy()
     for s in range(1, n_sub):
         a = s / (n_sub - 1)  # 1 at the exposure start
-        map_x, map_y = grid_x.copy(), grid_y.copy()
-        map_x[mask] -= a * flow[:, 0]
-        map_y[mask] -= a * flow[:, 1]
-        acc += cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return (acc / n_sub)[mask]
+        acc += cv2.remap(img, grid - np.float32(a) * flow_img, None, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+    return np.take(acc.reshape(-1, 3), idx, axis=0) / n_sub
 
 
 def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
@@ -191,19 +222,19 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     """
     rgb, depth, hits = scene.radiance(camera, R, t)
     mask, _ = scene._camera_rays(camera)
+    pix = scene._field_pixels(camera)
     n_sub = 1
     if prev_pose is not None and shutter > 0:
         R0, t0 = interpolate_pose(prev_pose[0], prev_pose[1], R, t, 1.0 - shutter)
         blur = blur_length_px(camera, hits, R0, t0, R, t)
         n_sub = int(np.clip(np.ceil(blur / 1.0), 1, MAX_SUBFRAMES))
         if n_sub > 1:
-            rgb = _flow_blur(camera, mask, rgb, hits, R0, t0, n_sub)
-    mask, _ = scene._camera_rays(camera)
+            rgb = _flow_blur(camera, mask, pix, rgb, hits, R0, t0, n_sub)
     lum = rgb @ np.array([0.3, 0.59, 0.11], np.float32)
     gain = 0.8 / max(float(np.percentile(lum, 90)), 1e-6)
     img = rgb * gain
     # vignetting: radial loss of the relay optics
-    yy, xx = np.nonzero(mask)
+    _, xx, yy = pix
     r2 = ((xx - camera.cx) ** 2 + (yy - camera.cy) ** 2) / max(camera.mask_radius, 1.0) ** 2
     img *= (1.0 - 0.35 * r2)[:, None]
     if noise > 0:
@@ -211,9 +242,5 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
         img = img + sigma * rng.standard_normal(img.shape).astype(np.float32)
     img = np.clip(img, 0.0, 1.0) ** (1 / 2.2)
     out = np.zeros((camera.height, camera.width, 3), np.uint8)
-    out[mask] = np.round(img[:, ::-1] * 255).astype(np.uint8)  # RGB -> BGR
-    depth_img = np.full((camera.height, camera.width), np.inf, np.float32)
-    depth_img[mask] = depth
-    hit_img = np.full((camera.height, camera.width, 3), np.nan, np.float32)
-    hit_img[mask] = hits
-    return Frame(out, depth_img, hit_img, n_sub)
+    out.reshape(-1, 3)[pix[0]] = np.round(img[:, ::-1] * 255).astype(np.uint8)  # RGB -> BGR
+    return Frame(out, n_sub, mask, depth, hits)

@@ -19,7 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter, map_coordinates
+from numba import njit
+from scipy.ndimage import gaussian_filter
 
 TILE_PX = 1024
 TILE_MM = 16.0
@@ -122,6 +123,12 @@ class WallTexture:
     def albedo(self, p: np.ndarray, normal: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
         """Albedo at wall points.
 
+        The volume is interpolated trilinearly (clamped at its border), the two strongest of
+        the three triplanar projections (weights |n|^4; the third carries < 10 % almost
+        everywhere) are looked up bilinearly in the periodic tiles at the two mip levels around
+        the pixel's footprint, and blended. One compiled pass per point (:func:`_albedo_kernel`):
+        the same arithmetic in NumPy was half of the renderer's time.
+
         Parameters
         ----------
         p : (n, 3) hit points, mm
@@ -132,33 +139,13 @@ class WallTexture:
         -------
         (n, 3) float32 RGB albedo in [0, 1]
         """
-        coords = ((p - self.volume_origin) / VOLUME_STEP_MM).T
-        vol = np.stack([map_coordinates(self.volume[..., c], coords, order=1, mode="nearest")
-                        for c in range(3)], axis=1)
-        warp = vol[:, 1:] * 1.5  # mm of domain warp
-        # triplanar weights; the weakest of the three planes is dropped (with |n|^4 weights it
-        # carries < 10 % almost everywhere), which saves a third of the lookups
-        w = np.abs(normal).astype(np.float32) ** 4
-        planes = np.argsort(-w, axis=1)[:, :2]
-        w2 = np.take_along_axis(w, planes, axis=1)
-        w2 /= w2.sum(axis=1, keepdims=True)
-        pw = p + np.stack([warp[:, 0], warp[:, 1], warp[:, 0]], axis=1)  # warped position
-        # plane k projects onto axes PLANE_AXES[k]
-        ua = np.take_along_axis(pw, PLANE_AXES[planes, 0], axis=1) / TILE_MM
-        ub = np.take_along_axis(pw, PLANE_AXES[planes, 1], axis=1) / TILE_MM
-        texel_mm = TILE_MM / TILE_PX
-        n_levels = len(self.mips[0])
-        level = np.clip(np.log2(np.maximum(footprint_mm, 1e-6) / texel_mm), 0, n_levels - 1.001)
-        l0 = np.floor(level).astype(np.int64)
-        frac = (level - l0)[:, None].astype(np.float32)
-        out = np.zeros((len(p), 3), np.float32)
-        for j in range(2):
-            uv = np.stack([ua[:, j], ub[:, j]], axis=1)
-            s = (self._sample(planes[:, j], uv, l0) * (1 - frac)
-                 + self._sample(planes[:, j], uv, l0 + 1) * frac)
-            out += w2[:, j:j + 1] * s
-        patch = 1.0 + self.patch_amp * np.tanh(vol[:, :1])
-        return np.clip(out * patch * self.base_rgb, 0.0, 1.0)
+        flat, offsets = self._flat()
+        out = np.empty((len(p), 3), np.float32)
+        _albedo_kernel(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(normal, np.float64),
+                       np.ascontiguousarray(footprint_mm, np.float64), self.volume,
+                       self.volume_origin.astype(np.float64), flat, offsets,
+                       self.base_rgb.astype(np.float64), float(self.patch_amp), out)
+        return out
 
     def _flat(self) -> tuple[np.ndarray, np.ndarray]:
         """All planes' mip levels in one (total, 3) array, and the row offset of each
@@ -173,23 +160,92 @@ class WallTexture:
             self._flat_cache = (np.concatenate(arrays), offsets)
         return self._flat_cache
 
-    def _sample(self, plane: np.ndarray, uv: np.ndarray, level: np.ndarray) -> np.ndarray:
-        """Bilinear lookup of the periodic tiles at per-point ``plane`` and mip ``level``.
 
-        plane, level : (n,) int; uv : (n, 2) in tile units. Returns (n, 3) float32.
-        """
-        flat, offsets = self._flat()
-        n = (TILE_PX >> level).astype(np.int64)
-        x = uv[:, 0] * n - 0.5
-        y = uv[:, 1] * n - 0.5
-        x0, y0 = np.floor(x), np.floor(y)
-        fx = (x - x0).astype(np.float32)[:, None]
-        fy = (y - y0).astype(np.float32)[:, None]
-        x0 = x0.astype(np.int64) % n
-        y0 = y0.astype(np.int64) % n
-        x1, y1 = (x0 + 1) % n, (y0 + 1) % n
-        base = offsets[plane, level]
-        r0, r1 = base + y0 * n, base + y1 * n
-        top = np.take(flat, r0 + x0, axis=0) * (1 - fx) + np.take(flat, r0 + x1, axis=0) * fx
-        bot = np.take(flat, r1 + x0, axis=0) * (1 - fx) + np.take(flat, r1 + x1, axis=0) * fx
-        return top * (1 - fy) + bot * fy
+@njit(cache=True, nogil=True)
+def _tile_bilinear(flat, base, n, u, v, out3, weight):
+    """Add ``weight`` x the bilinear lookup at tile units (u, v) of the periodic n x n tile
+    whose texels start at row ``base`` of ``flat`` into ``out3`` (3,)."""
+    x = u * n - 0.5
+    y = v * n - 0.5
+    xf, yf = np.floor(x), np.floor(y)
+    fx, fy = x - xf, y - yf
+    m = n - 1                      # n is a power of two: & m is the periodic wrap (also < 0)
+    x0, y0 = int(xf) & m, int(yf) & m
+    x1, y1 = (x0 + 1) & m, (y0 + 1) & m
+    r0, r1 = base + y0 * n, base + y1 * n
+    for c in range(3):
+        top = flat[r0 + x0, c] * (1 - fx) + flat[r0 + x1, c] * fx
+        bot = flat[r1 + x0, c] * (1 - fx) + flat[r1 + x1, c] * fx
+        out3[c] += weight * (top * (1 - fy) + bot * fy)
+
+
+@njit(cache=True, nogil=True)
+def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb, patch_amp, out):
+    """:meth:`WallTexture.albedo` for every point; writes ``out`` (n, 3) float32.
+
+    p, normal : (n, 3) float64; footprint : (n,) mm; volume : (nx, ny, nz, 3) float32 on the
+    VOLUME_STEP_MM grid from ``origin`` (3,); flat, offsets : :meth:`WallTexture._flat`.
+    """
+    nx, ny, nz = volume.shape[0], volume.shape[1], volume.shape[2]
+    dims = (nx, ny, nz)
+    n_levels = offsets.shape[1]
+    texel_mm = TILE_MM / TILE_PX
+    vol = np.empty(3)
+    acc = np.empty(3)
+    pw = np.empty(3)
+    w = np.empty(3)
+    idx = np.empty(3, np.int64)
+    frac = np.empty(3)
+    for i in range(p.shape[0]):
+        # coarse volume: trilinear, coordinates clamped to the grid
+        for a in range(3):
+            c = (p[i, a] - origin[a]) / VOLUME_STEP_MM
+            c = min(max(c, 0.0), dims[a] - 1.0)
+            k = min(int(np.floor(c)), dims[a] - 2)
+            idx[a] = k
+            frac[a] = c - k
+        for ch in range(3):
+            vol[ch] = 0.0
+        for dx in range(2):
+            wx = frac[0] if dx else 1.0 - frac[0]
+            for dy in range(2):
+                wy = frac[1] if dy else 1.0 - frac[1]
+                for dz in range(2):
+                    wz = frac[2] if dz else 1.0 - frac[2]
+                    ww = wx * wy * wz
+                    for ch in range(3):
+                        vol[ch] += ww * volume[idx[0] + dx, idx[1] + dy, idx[2] + dz, ch]
+        # domain warp (mm), then the two strongest triplanar projections
+        pw[0] = p[i, 0] + 1.5 * vol[1]
+        pw[1] = p[i, 1] + 1.5 * vol[2]
+        pw[2] = p[i, 2] + 1.5 * vol[1]
+        for a in range(3):
+            w2 = normal[i, a] * normal[i, a]
+            w[a] = w2 * w2
+        weakest = 2
+        if w[1] < w[weakest]:
+            weakest = 1
+        if w[0] < w[weakest]:
+            weakest = 0
+        level = np.log2(max(footprint[i], 1e-6) / texel_mm)
+        level = min(max(level, 0.0), n_levels - 1.001)
+        l0 = int(np.floor(level))
+        lf = level - l0
+        n0, n1 = TILE_PX >> l0, TILE_PX >> (l0 + 1)
+        wsum = 0.0
+        for k in range(3):
+            if k != weakest:
+                wsum += w[k]
+        for ch in range(3):
+            acc[ch] = 0.0
+        for k in range(3):
+            if k == weakest:
+                continue
+            wk = w[k] / wsum
+            u = pw[PLANE_AXES[k, 0]] / TILE_MM
+            v = pw[PLANE_AXES[k, 1]] / TILE_MM
+            _tile_bilinear(flat, offsets[k, l0], n0, u, v, acc, wk * (1.0 - lf))
+            _tile_bilinear(flat, offsets[k, l0 + 1], n1, u, v, acc, wk * lf)
+        patch = 1.0 + patch_amp * np.tanh(vol[0])
+        for ch in range(3):
+            out[i, ch] = min(max(acc[ch] * patch * base_rgb[ch], 0.0), 1.0)
