@@ -1,8 +1,9 @@
 """Test-session settings shared by every module.
 
-``make test`` runs the suite in two pytest-xdist workers, one module per worker at a time
-(``--dist loadfile``, so a module's fixtures are built once). The tiny end-to-end pipeline
-module takes about two thirds of the suite's time on its own, so it is collected first and
+``make test`` and ``make test-all`` run the suite in two pytest-xdist workers, one module per
+worker at a time (``--dist loadfile``, so a module's fixtures are built once). ``make test``
+leaves out the tests marked ``slow`` (the tiny end-to-end pipeline module); in ``make test-all``
+that module takes about two thirds of the suite's time on its own, so it is collected first and
 starts at once on one worker while the other works through the rest; collected where it sorts,
 it would start last and the suite would wait for it alone.
 """

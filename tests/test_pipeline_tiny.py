@@ -24,6 +24,8 @@ from test_cohort import rows_of
 
 from calyxcheck.synth.cohort import synthesize
 
+pytestmark = pytest.mark.slow    # make test-all (and CI) runs it; make test leaves it out
+
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).parent / "snakemake"
 SEED = 3
