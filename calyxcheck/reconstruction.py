@@ -131,12 +131,16 @@ DEFAULT_CONF = {
     "collapse_retries": 1,
     # Position priors: the keyframes of an EM-tracked reference video carry their EM sensor
     # position (tracker frame, mm) into the mapper, whose global bundle adjustments then hold
-    # the model to the track (COLMAP's pose priors, robust loss) and whose models come out in
-    # the tracker's frame at millimetre scale. The scale gauge is what a scale collapse and the
-    # drift across weakly connected junctions lose; the priors fix it.
+    # the model to the track (COLMAP's pose priors) and whose models come out in the tracker's
+    # frame at millimetre scale. The scale gauge is what a scale collapse and the drift across
+    # weakly connected junctions lose; the priors fix it.
     "em_position_priors": True,
     "em_prior_std_mm": 1.0,         # position prior standard deviation per axis, mm
-    "em_prior_robust_loss": True,   # Cauchy loss on the priors (COLMAP's scale: chi2(3) 95 %)
+    # Cauchy loss on the priors (COLMAP's scale: chi2(3) 95 %). Off: a stretch that drifts far
+    # from its priors then costs quadratically, where the Cauchy loss all but ignores it. On
+    # demo seed 7's two reference databases, with the loss 5 of 9 mappings (mapper seeds 0-3,
+    # some under load) left a stretch of both videos 4-28 mm off; without it 0 of 9 did.
+    "em_prior_robust_loss": False,
     "seed": 0,
     "num_threads": -1,              # COLMAP threads (-1: all cores)
 }

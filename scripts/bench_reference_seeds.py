@@ -38,6 +38,24 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
+def stage1_time(results: Path, phantom: str) -> dict:
+    """Stage-1 seconds of one phantom (the reconstruct and register jobs' Snakemake benchmarks),
+    its reference frames, minutes per 2000 of them, and the mapper seeds reconstruct tried."""
+    import csv
+
+    secs = 0.0
+    for rule in ("reconstruct", "register"):
+        path = results / "benchmarks" / rule / f"{phantom}.tsv"
+        if path.is_file():
+            with open(path, newline="") as fh:
+                secs += float(list(csv.DictReader(fh, delimiter="\t"))[-1]["s"])
+    rec = json.loads((results / "reference" / phantom / "reconstruction.json").read_text())
+    frames = int(rec.get("n_frames", rec["n_keyframes"]))
+    return {"stage1_s": secs, "n_reference_frames": frames,
+            "stage1_min_per_2000": secs / 60 * 2000 / max(frames, 1),
+            "mapping_seeds": rec.get("mapping", {}).get("seeds", [])}
+
+
 def run_seed(out: Path, seed: int, preset: str, cores: int, trainees: int | None = None) -> list[dict]:
     """Stage 1 of one synthetic cohort; one dict per phantom (its accuracy.json + timing).
     ``trainees``: trainee videos per phantom (None: the preset's; stage 1 needs none, and the
@@ -57,7 +75,7 @@ def run_seed(out: Path, seed: int, preset: str, cores: int, trainees: int | None
     rows = []
     for acc in sorted((results / "reference").glob("*/accuracy.json")):
         rows.append({"seed": seed, "phantom": acc.parent.name, "wall_s": wall,
-                     **json.loads(acc.read_text())})
+                     **json.loads(acc.read_text()), **stage1_time(results, acc.parent.name)})
     if proc.returncode != 0:
         failed = sorted(p.parent.name for p in (results / "reference").glob("*/ct_mesh.ply")
                         if not (p.parent / "accuracy.json").is_file())
@@ -88,7 +106,7 @@ def main() -> int:
 
     rows = []
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
-          f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'wall s':>7}  result")
+          f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'min/2000':>8}  result")
     for seed in _seeds(args.seeds):
         for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees):
             rows.append(r)
@@ -100,20 +118,29 @@ def main() -> int:
             ok = (r.get("gt_pose_error_mean_mm", float("inf")) <= args.max_error_mm
                   and r.get("gt_pose_error_far_fraction", float("inf")) <= args.max_far_fraction)
             r["success"] = ok
+            # right at the first mapping: right, with one mapper seed and no remap by register
+            r["first_mapping"] = ok and not r.get("remapped") and len(r.get("mapping_seeds") or [0]) == 1
             print(f"{seed:>4} {r['phantom']:<12} {r['registered_fraction']:>8.3f} "
                   f"{r['chamfer_mean_mm']:>8.3f} {r['hausdorff99_mm']:>7.2f} "
                   f"{r.get('gt_pose_error_mean_mm', float('nan')):>8.3f} "
                   f"{r.get('gt_pose_error_far_fraction', float('nan')):>8.3f} "
-                  f"{r.get('em_pose_error_mean_mm', float('nan')):>8.3f} {r['wall_s']:>7.0f}  "
+                  f"{r.get('em_pose_error_mean_mm', float('nan')):>8.3f} "
+                  f"{r.get('stage1_min_per_2000', float('nan')):>8.1f}  "
                   f"{'ok' if ok else 'FAILED'}"
                   + (f" (mapped again, seed {r['remapped']['seed']})" if r.get("remapped") else ""),
                   flush=True)
     n_ok = sum(bool(r.get("success")) for r in rows)
+    n_first = sum(bool(r.get("first_mapping")) for r in rows)
+    per_2000 = sorted(r["stage1_min_per_2000"] for r in rows if "stage1_min_per_2000" in r)
     n_failed = sum("error" in r for r in rows)
     print(f"automatic registration right (mean <= {args.max_error_mm} mm, <= "
           f"{100 * args.max_far_fraction:g} % > 3 mm): {n_ok} of {len(rows)} "
           f"reference models; {n_failed} refused (a job failed: the trust checks or an "
           f"earlier step), {len(rows) - n_ok - n_failed} accepted although wrong (silent)")
+    print(f"right at the first mapping (one mapper seed, no remap): {n_first} of {len(rows)}")
+    if per_2000:
+        print(f"stage 1 (reconstruct + register) per 2000 reference frames: median "
+              f"{per_2000[len(per_2000) // 2]:.1f} min, max {per_2000[-1]:.1f} min")
     by_seed: dict[int, bool] = {}
     for r in rows:
         by_seed[r["seed"]] = by_seed.get(r["seed"], True) and bool(r.get("success"))

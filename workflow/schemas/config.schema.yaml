@@ -482,7 +482,7 @@ properties:
       em_position_priors:
         description: >-
           The EM-tracked reference videos' sensor positions (the sample sheet's em_path) are
-          the mapper's position priors (COLMAP pose priors, robust loss): its global bundle
+          the mapper's position priors (COLMAP pose priors): its global bundle
           adjustments hold those keyframes to the track, which fixes the model's scale, and the
           model comes out in the tracker's frame in mm. Without an EM-tracked reference video
           this does nothing.
@@ -493,6 +493,14 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 1.0
+      em_prior_robust_loss:
+        description: >-
+          A Cauchy loss on the position priors (COLMAP's use_robust_loss_on_prior_position).
+          Off by default: with it, a stretch of the model that drifted far from its priors
+          costs almost nothing, and on demo seed 7 five of nine mappings kept such a stretch
+          4-28 mm off (none of nine without it). On for EM tracks with gross outliers.
+        type: boolean
+        default: false
       seed:
         description: Seed of the vocabulary and the mapper.
         type: integer
