@@ -139,7 +139,8 @@ DEFAULT_CONF = {
     # Cauchy loss on the priors (COLMAP's scale: chi2(3) 95 %). Off: a stretch that drifts far
     # from its priors then costs quadratically, where the Cauchy loss all but ignores it. On
     # demo seed 7's two reference databases, with the loss 5 of 9 mappings (mapper seeds 0-3,
-    # some under load) left a stretch of both videos 4-28 mm off; without it 0 of 9 did.
+    # some under load) left a stretch of both videos 4-28 mm off; without it none of 9 quiet
+    # ones did, and the demo's own run under load one, 4.6 mm (environment-notes.md).
     "em_prior_robust_loss": False,
     "seed": 0,
     "num_threads": -1,              # COLMAP threads (-1: all cores)

@@ -498,7 +498,8 @@ properties:
           A Cauchy loss on the position priors (COLMAP's use_robust_loss_on_prior_position).
           Off by default: with it, a stretch of the model that drifted far from its priors
           costs almost nothing, and on demo seed 7 five of nine mappings kept such a stretch
-          4-28 mm off (none of nine without it). On for EM tracks with gross outliers.
+          4-28 mm off (none of nine quiet mappings without it). On for EM tracks with gross
+          outliers.
         type: boolean
         default: false
       seed:
