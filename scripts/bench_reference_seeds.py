@@ -13,7 +13,7 @@ the issue's measure); with ``--json`` also writes the rows.
 
 A seed's folders are kept (``OUT/seed-N/data``, ``OUT/seed-N/results``) and a finished seed is
 not recomputed, so the script can be stopped and restarted. With ``--trainees 0`` a demo seed
-takes ~15 min on two cores with the stage-1 defaults of issue 30 (5-9 min to render, 4-5 min of
+takes ~11 min on two cores with the stage-1 defaults of issue 30 (~3 min to render, 3-4 min of
 stage 1 per phantom, more where ``register`` maps a database again).
 """
 
