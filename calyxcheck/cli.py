@@ -29,7 +29,7 @@ def _frames(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     table = main(args.video, out / "images", out / "frames.parquet", out / "mask.png",
-                 {"stride": args.stride, "image_format": args.format})
+                 {"stride": args.stride, "image_format": args.format}, given_mask=args.mask)
     print(f"{pq.read_metadata(table).num_rows} frames -> {out}/images, {out}/frames.parquet, {out}/mask.png")
     return 0
 
@@ -161,11 +161,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trainees", type=int, default=None, help="trainees per phantom (default: the preset's)")
     s.set_defaults(func=_synth)
 
-    f = sub.add_parser("frames", help="stride-sample a video, detect the field stop, score sharpness")
+    f = sub.add_parser("frames", help="stride-sample a video, detect the field of view, score sharpness")
     f.add_argument("video")
     f.add_argument("--out", required=True, help="frame folder (frames.parquet, mask.png, images)")
     f.add_argument("--stride", type=int, default=2)
     f.add_argument("--format", choices=["jpg", "png"], default="jpg")
+    f.add_argument("--mask", default=None,
+                   help="field-of-view mask (PNG at the video's size, white inside) to use "
+                        "instead of detecting the field")
     f.set_defaults(func=_frames)
 
     # stages whose module defines its own add_arguments(parser) and run(args)

@@ -65,8 +65,28 @@ _MIN_CONTRAST = 20.0
 _COARSE_LEVEL = 0.25
 # The fitted circle must explain the bright region this well (intersection over union).
 _MIN_IOU = 0.85
-# A field stop smaller than this fraction of the shorter image side is not a field stop.
+# A field stop smaller than this fraction of the shorter image side is not a field stop (for
+# an outline: the radius of the largest disc inside it).
 _MIN_RADIUS_FRACTION = 0.1
+# A pixel whose per-pixel maximum and minimum over the sampled frames differ by this many grey
+# levels or more has changed over the video (the scope's picture; an overlay's text does not).
+_STATIC_RANGE = 6
+# The bright region is opened by a disc of this fraction of the shorter frame side (radius),
+# so that an overlay's thin strokes do not join the field.
+_OPEN_FRACTION = 0.005
+# Other bright parts join the field's main part when at least this large (share of its area)
+# and changing over at least this share of their pixels.
+_MIN_PART_SHARE = 0.05
+_MIN_CHANGING_SHARE = 0.3
+# The rim is a circle when 95 % of its points are within this many px of the fitted circle
+# (or 1 % of its radius, whichever is more); a digital scope's octagon deviates by ~3 % of it.
+_CIRCLE_MAX_DEV_PX = 1.0
+# An outline is a polygon when this many corners or fewer, with straight sides to this many px,
+# explain its rim (an octagon: 8).
+_POLYGON_MAX_VERTICES = 12
+_POLYGON_EPS_PX = 1.5
+# Area over convex-hull area of an outline field below this: not a field of view.
+_MIN_SOLIDITY = 0.9
 
 _FRAME_NAME = re.compile(r"^[0-9]{6,}\.(jpg|png)$")
 
@@ -77,32 +97,108 @@ class VideoError(ValueError):
 
 @dataclass(frozen=True)
 class FieldStop:
-    """The endoscope's circular field stop in image coordinates.
+    """The endoscope's field of view in image coordinates: a circle, or an outline.
 
     Attributes
     ----------
     cx, cy : float
-        Centre in pixels (OpenCV convention: pixel ``(0, 0)``'s centre is at ``(0.0, 0.0)``).
+        Circle centre in pixels (OpenCV convention: pixel ``(0, 0)``'s centre is at
+        ``(0.0, 0.0)``); for an outline, its centroid.
     r : float
-        Radius in pixels, to the half-way crossing of the rim's brightness edge.
+        Circle radius in pixels, to the half-way crossing of the rim's brightness edge; for an
+        outline, the radius of the circle of the same area.
+    shape : str
+        ``circle`` (the whole rim in the frame), ``clipped_circle`` (the frame edge cuts it),
+        ``polygon`` (a convex outline of at most :data:`_POLYGON_MAX_VERTICES` corners: an
+        octagonal digital scope), ``outline`` (any other outline: a rounded square, a circle
+        with a curved edge) or ``given`` (a mask supplied by the user).
+    outline : tuple of (x, y)
+        The outline's vertices in pixels, in order (empty for circles).
     """
 
     cx: float
     cy: float
     r: float
+    shape: str = "circle"
+    outline: tuple = ()
+
+    @property
+    def is_circle(self) -> bool:
+        return self.shape in ("circle", "clipped_circle")
 
     def mask(self, width: int, height: int, erode_px: float = 0.0) -> np.ndarray:
-        """Mask of the pixels whose centre lies inside the circle shrunk by ``erode_px``.
+        """Mask of the pixels whose centre lies inside the shape shrunk by ``erode_px``.
 
         Returns
         -------
         (height, width) uint8
             255 inside, 0 outside.
         """
-        y, x = np.mgrid[0:height, 0:width]
-        r = max(self.r - erode_px, 0.0)
-        inside = (x - self.cx) ** 2 + (y - self.cy) ** 2 <= r * r
-        return np.where(inside, np.uint8(255), np.uint8(0))
+        if self.is_circle:
+            y, x = np.mgrid[0:height, 0:width]
+            r = max(self.r - erode_px, 0.0)
+            inside = (x - self.cx) ** 2 + (y - self.cy) ** 2 <= r * r
+            return np.where(inside, np.uint8(255), np.uint8(0))
+        return _outline_mask(np.asarray(self.outline, np.float64), width, height, erode_px)
+
+    def metadata(self) -> dict:
+        """The frame table's ``mask_*`` metadata of this shape (JSON-ready)."""
+        meta = {"mask_shape": self.shape, "mask_cx": self.cx, "mask_cy": self.cy, "mask_r": self.r}
+        if not self.is_circle:
+            meta["mask_outline"] = [[round(float(x), 2), round(float(y), 2)] for x, y in self.outline]
+        return meta
+
+    @classmethod
+    def from_outline(cls, outline: np.ndarray, shape: str, width: int, height: int) -> FieldStop:
+        """An outline shape, (n, 2) float px vertices in order; centroid and equal-area radius
+        from its raster."""
+        raster = _outline_mask(np.asarray(outline, np.float64), width, height, 0.0)
+        m = cv2.moments(raster, binaryImage=True)
+        if m["m00"] <= 0:
+            raise ValueError("the outline covers no pixel")
+        return cls(float(m["m10"] / m["m00"]), float(m["m01"] / m["m00"]),
+                   float(math.sqrt(m["m00"] / math.pi)), shape,
+                   tuple((float(x), float(y)) for x, y in np.asarray(outline)))
+
+
+def _outline_mask(outline: np.ndarray, width: int, height: int, erode_px: float) -> np.ndarray:
+    """(height, width) uint8 mask (255 inside) of a polygon (n, 2) px, eroded by ``erode_px``: a
+    pixel stays when its centre is at least ``erode_px`` from the outside."""
+    raster = np.zeros((height, width), np.uint8)
+    shift = 4                                          # sub-pixel vertices, 1/16 px
+    pts = np.round(np.asarray(outline) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.fillPoly(raster, [pts], 255, lineType=cv2.LINE_8, shift=shift)
+    if erode_px > 0:
+        # distance from each pixel centre to the nearest outside pixel centre; the boundary
+        # lies half a pixel before it
+        padded = cv2.copyMakeBorder(raster, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=255)
+        dist = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+        raster = np.where((raster > 0) & (dist >= erode_px + 0.5), np.uint8(255), np.uint8(0))
+    return raster
+
+
+def read_mask(path: str | os.PathLike, width: int, height: int) -> FieldStop:
+    """A field-of-view mask given by the user: a PNG (or any image OpenCV reads), white (> 127)
+    inside, at the video's own size. The largest white region counts; its outline is kept.
+
+    Raises
+    ------
+    VideoError
+        The file is missing or unreadable, has another size, or holds no white region.
+    """
+    path = Path(path)
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
+    if img is None:
+        raise VideoError(f"{path}: the field-of-view mask cannot be read (a PNG, white inside)")
+    if img.shape != (height, width):
+        raise VideoError(f"{path}: the mask is {img.shape[1]}x{img.shape[0]} px but the video is "
+                         f"{width}x{height} px; give a mask at the video's own size")
+    contours, _ = cv2.findContours((img > 127).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        raise VideoError(f"{path}: the mask has no white (> 127) region")
+    c = max(contours, key=cv2.contourArea).reshape(-1, 2).astype(np.float64)
+    return FieldStop.from_outline(c, "given", width, height)
 
 
 # --------------------------------------------------------------------------- video reading
@@ -138,32 +234,34 @@ def _strided_frames(cap: cv2.VideoCapture, video_path: Path, stride: int, start:
 
 
 def _scan(video_path: Path, stride: int, threads: int):
-    """First pass: count frames, read fps and size, and take the per-pixel maximum.
+    """First pass: count frames, read fps and size, and take the per-pixel maximum and minimum.
 
     Returns
     -------
     n_frames : int
     fps : float
-    peak : (height, width) uint8
-        Per-pixel maximum over the sampled frames of the grey image, each frame median-filtered
-        (3x3) first so that single noisy pixels do not light up the black surround.
+    peak, floor : (height, width) uint8
+        Per-pixel maximum and minimum over the sampled frames of the grey image, each frame
+        median-filtered (3x3) first so that single noisy pixels do not light up the black
+        surround.
     """
     cap = _open(video_path, threads)
     try:
         fps = float(cap.get(cv2.CAP_PROP_FPS))
-        peak = None
+        peak = floor = None
         n = 0
         for n, frame in _strided_frames(cap, video_path, stride, start=1):
             if frame is None:
                 continue
             grey = cv2.medianBlur(_grey(frame), 3)
             if peak is None:
-                peak = grey.copy()
+                peak, floor = grey.copy(), grey.copy()
             elif grey.shape != peak.shape:
                 raise VideoError(f"{video_path}: frame {n - 1} is {grey.shape[1]}x{grey.shape[0]} "
                                  f"px, earlier frames {peak.shape[1]}x{peak.shape[0]} px")
             else:
                 np.maximum(peak, grey, out=peak)
+                np.minimum(floor, grey, out=floor)
         reported = cap.get(cv2.CAP_PROP_FRAME_COUNT)
     finally:
         cap.release()
@@ -180,7 +278,7 @@ def _scan(video_path: Path, stride: int, threads: int):
     if not math.isfinite(fps) or fps <= 0:
         raise VideoError(f"{video_path}: the video has no valid frame rate ({fps!r}); frame times "
                          "cannot be computed")
-    return n, fps, peak
+    return n, fps, peak, floor
 
 
 # ----------------------------------------------------------------------- field stop detection
@@ -249,28 +347,161 @@ def _refine_edge(peak: np.ndarray, cx: float, cy: float, r: float):
     return cx + np.cos(theta[rows]) * rho, cy + np.sin(theta[rows]) * rho
 
 
-def detect_field_stop(peak: np.ndarray, name: str | os.PathLike = "image") -> FieldStop:
-    """Find the endoscope's circular field stop in a per-pixel maximum (or any bright) image.
+_HOW_TO_GIVE_A_MASK = ("give the field-of-view mask yourself (a PNG at the video's size, white "
+                       "inside): calibration.scopes.<scope>.mask in the config, a mask_path "
+                       "column in the video sheet, or --mask")
+
+
+def _filled(component: np.ndarray) -> np.ndarray:
+    """(h, w) uint8 0/1: a connected region with its holes filled."""
+    contours, _ = cv2.findContours(component.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_NONE)
+    filled = np.zeros(component.shape, np.uint8)
+    cv2.drawContours(filled, [max(contours, key=len)], -1, 1, thickness=cv2.FILLED)
+    return filled
+
+
+def _field_region(peak: np.ndarray, floor: np.ndarray | None, lo: float, hi: float) -> np.ndarray | None:
+    """The field of view as a region, (h, w) uint8 0/1 with its holes filled, or None.
+
+    The bright part of the per-pixel maximum, opened so that thin strokes (an overlay's text)
+    fall away from the field, split into connected parts. The field's main part is the one in
+    which the picture changes most over the video (where the per-pixel minimum is known: a
+    static logo or text block is bright but never changes, a running timestamp changes but is
+    small), else the largest. Other parts join it when they are large and change too (a dark
+    fold the scope never looked into can cut a real field in two): the region is then the
+    convex hull of the parts.
+    """
+    h, w = peak.shape
+    bright = (peak > lo + _COARSE_LEVEL * (hi - lo)).astype(np.uint8)
+    k = 2 * max(1, round(_OPEN_FRACTION * min(h, w))) + 1
+    bright = cv2.morphologyEx(bright, cv2.MORPH_OPEN,
+                              cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    bright = cv2.morphologyEx(bright, cv2.MORPH_CLOSE,
+                              cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(bright, connectivity=8)
+    if n_labels < 2:
+        return None
+    area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+    score, changing_share = area, np.ones_like(area)
+    if floor is not None:
+        moving = (peak.astype(np.int16) - np.asarray(floor, np.int16)) >= _STATIC_RANGE
+        changing = np.bincount(labels[moving], minlength=n_labels)[1:].astype(np.float64)
+        if changing.max() > 0:
+            score, changing_share = changing, changing / area
+    main = int(np.argmax(score))
+    parts = (area >= _MIN_PART_SHARE * area[main]) & (changing_share >= _MIN_CHANGING_SHARE)
+    parts[main] = True
+    keep = np.zeros(n_labels, bool)
+    keep[1:] = parts
+    if parts.sum() == 1:
+        return _filled(labels == 1 + main)
+    # the parts together, with the gaps between them: their convex hull
+    ys, xs = np.nonzero(keep[labels])
+    hull = cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32))
+    region = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(region, hull, 1)
+    return region
+
+
+def _rim_points(peak: np.ndarray, region: np.ndarray, cx: float, cy: float, r_eq: float):
+    """The rim of a star-shaped field along rays from ``(cx, cy)``: where the brightness crosses
+    half-way between inside and outside, near the region's outermost pixel on the ray.
+
+    Returns
+    -------
+    x, y : (n,) float
+        Rim points in ray order (rays without a clear edge give none).
+    on_border : (n,) bool
+        True where the field runs into the frame edge on that ray (the point is on the edge).
+    """
+    from scipy.ndimage import map_coordinates
+
+    h, w = peak.shape
+    n_rays = int(np.clip(2 * math.pi * r_eq, 90, 720))
+    theta = np.linspace(0.0, 2 * math.pi, n_rays, endpoint=False)
+    c, s = np.cos(theta), np.sin(theta)
+    # where each ray leaves the frame ([-0.5, w - 0.5] x [-0.5, h - 0.5])
+    with np.errstate(divide="ignore"):
+        tx = np.where(c > 0, (w - 0.5 - cx) / c, np.where(c < 0, (-0.5 - cx) / c, np.inf))
+        ty = np.where(s > 0, (h - 0.5 - cy) / s, np.where(s < 0, (-0.5 - cy) / s, np.inf))
+    exit_rho = np.minimum(tx, ty)
+    step = 0.5
+    radii = np.arange(0.0, float(exit_rho.max()) + step, step)
+    xs, ys = cx + c[:, None] * radii, cy + s[:, None] * radii
+    in_frame = radii[None, :] <= exit_rho[:, None] - 0.5
+    xi = np.clip(np.round(xs), 0, w - 1).astype(int)
+    yi = np.clip(np.round(ys), 0, h - 1).astype(int)
+    inside = (region[yi, xi] > 0) & in_frame
+    outermost = radii.size - 1 - np.argmax(inside[:, ::-1], axis=1)
+    rho0 = np.where(inside.any(axis=1), radii[outermost], np.nan)
+    on_border = rho0 >= exit_rho - 1.5
+
+    half = float(np.clip(0.05 * r_eq, 3.0, 20.0))
+    offs = np.arange(-2 * half, 2 * half + step / 2, step)
+    rr = rho0[:, None] + offs[None, :]
+    prof = map_coordinates(peak.astype(np.float32), [(cy + s[:, None] * rr).ravel(),
+                                                     (cx + c[:, None] * rr).ravel()],
+                           order=1, mode="nearest").reshape(rr.shape)
+    level_in = np.median(prof[:, offs <= -half], axis=1)
+    level_out = np.median(prof[:, offs >= half], axis=1)
+    mid = 0.5 * (level_in + level_out)
+    above = prof > mid[:, None]
+    last = above.shape[1] - 1 - np.argmax(above[:, ::-1], axis=1)
+    rows = np.arange(n_rays)
+    v0 = prof[rows, last]
+    v1 = prof[rows, np.minimum(last + 1, above.shape[1] - 1)]
+    frac = np.clip((v0 - mid) / np.maximum(v0 - v1, 1e-6), 0.0, 1.0)
+    rho = rho0 + offs[last] + frac * step
+    ok = np.isfinite(rho0) & (level_in - level_out >= _MIN_CONTRAST / 2) & above.any(axis=1) \
+        & (last < above.shape[1] - 1)
+    rho = np.where(on_border, exit_rho, rho)
+    ok = (ok | on_border) & np.isfinite(rho0)
+    rho = np.minimum(rho, exit_rho)
+    return cx + c[ok] * rho[ok], cy + s[ok] * rho[ok], on_border[ok]
+
+
+def _drop_notches(x: np.ndarray, y: np.ndarray, on_border: np.ndarray, r_eq: float):
+    """Rim points without the notches of a dark fold that reaches the rim (a real field's edge
+    is convex, or bowed inwards by little when undistorted): points more than
+    ``max(2 px, 4 % of r_eq)`` inside the convex hull of all of them are dropped."""
+    hull = cv2.convexHull(np.column_stack([x, y]).astype(np.float32))
+    depth = np.array([cv2.pointPolygonTest(hull, (float(a), float(b)), True) for a, b in zip(x, y)])
+    keep = depth <= max(2.0, 0.04 * r_eq)
+    return x[keep], y[keep], on_border[keep]
+
+
+def detect_field_stop(peak: np.ndarray, name: str | os.PathLike = "image",
+                      floor: np.ndarray | None = None) -> FieldStop:
+    """Find the endoscope's field of view -- a circle, or any outline -- in a video's statistics.
+
+    The field is the bright (and, with ``floor``, changing) region; its rim is located along
+    rays from its centroid at the half-way crossing of the brightness edge. When a circle
+    explains the rim to :data:`_CIRCLE_MAX_DEV_PX` it is a circle (refined as before), cut by the
+    frame edge or not; otherwise the rim itself is the outline (simplified to a polygon of few
+    corners when it is one, such as a digital scope's octagon).
 
     Parameters
     ----------
     peak : (height, width) uint8 or float
-        Grey image that is bright inside the field stop and dark outside, e.g. the per-pixel
+        Grey image that is bright inside the field and dark outside, e.g. the per-pixel
         maximum over a video's frames.
     name : str or path-like
         Named in error messages (the video file).
+    floor : (height, width) array, optional
+        The per-pixel minimum over the same frames: pixels that never change (a tower's text
+        overlay, a logo) are then left out of the field.
 
     Returns
     -------
     FieldStop
-        Centre and radius in pixels. Where the image border cuts the disc, only the visible
-        part of the rim is fitted.
 
     Raises
     ------
     VideoError
-        No field stop found: the image is dark or flat, the bright region reaches the image
-        border all round (no rim visible), or it is not a disc.
+        No field found: the image is dark or flat, the bright region reaches the frame edge all
+        round (no rim visible), or it is too small or too thin to be a scope's field of view.
+        The message says how to give the mask instead.
     """
     peak = np.asarray(peak)
     h, w = peak.shape
@@ -278,25 +509,41 @@ def detect_field_stop(peak: np.ndarray, name: str | os.PathLike = "image") -> Fi
     if hi - lo < _MIN_CONTRAST:
         raise VideoError(f"{name}: no field stop found: the frames are dark or flat (grey levels "
                          f"{lo:.0f}-{hi:.0f} between the 1st and 99th percentile of the per-pixel "
-                         "maximum)")
-    binary = (peak > lo + _COARSE_LEVEL * (hi - lo)).astype(np.uint8)
-    binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
-    if n_labels < 2:
-        raise VideoError(f"{name}: no field stop found: no bright region")
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    component = (labels == k).astype(np.uint8)
-    contours, _ = cv2.findContours(component, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    pts = max(contours, key=len).reshape(-1, 2).astype(np.float64)
-    on_border = (pts[:, 0] <= 0) | (pts[:, 0] >= w - 1) | (pts[:, 1] <= 0) | (pts[:, 1] >= h - 1)
-    pts = pts[~on_border]
-    if len(pts) < 16:
+                         f"maximum); {_HOW_TO_GIVE_A_MASK}")
+    region = _field_region(peak, floor, lo, hi)
+    if region is None:
+        raise VideoError(f"{name}: no field stop found: no bright region; {_HOW_TO_GIVE_A_MASK}")
+    contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    pts = np.concatenate([c.reshape(-1, 2) for c in contours]).astype(np.float64)
+    on_frame_edge = (pts[:, 0] <= 0) | (pts[:, 0] >= w - 1) | (pts[:, 1] <= 0) | (pts[:, 1] >= h - 1)
+    if (~on_frame_edge).sum() < 16:
         raise VideoError(f"{name}: no field stop found: the bright region fills the frame up to "
-                         "its border, so no circular rim is visible")
+                         f"its border, so no rim is visible; {_HOW_TO_GIVE_A_MASK}")
+    # too small or too thin: the largest disc inside the region
+    inscribed = float(cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, 5).max())
+    if inscribed < _MIN_RADIUS_FRACTION * min(h, w):
+        raise VideoError(f"{name}: no field stop found: the bright region is too small or thin for "
+                         f"a field of view (largest inscribed disc of radius {inscribed:.1f} px in "
+                         f"a {w}x{h} px frame); {_HOW_TO_GIVE_A_MASK}")
+    m = cv2.moments(region, binaryImage=True)
+    gx, gy, r_eq = m["m10"] / m["m00"], m["m01"] / m["m00"], math.sqrt(m["m00"] / math.pi)
+    rx, ry, rim_on_edge = _drop_notches(*_rim_points(peak, region, gx, gy, r_eq), r_eq)
+    if (~rim_on_edge).sum() >= 16:
+        cx, cy, r, _ = _robust_circle(rx[~rim_on_edge], ry[~rim_on_edge])
+        dev = np.abs(np.hypot(rx[~rim_on_edge] - cx, ry[~rim_on_edge] - cy) - r)
+        if math.isfinite(r) and np.percentile(dev, 95) <= max(_CIRCLE_MAX_DEV_PX, 0.01 * r):
+            return _circle(peak, region, pts[~on_frame_edge], name)
+    return _outline(rx, ry, region, name, w, h)
+
+
+def _circle(peak: np.ndarray, region: np.ndarray, pts: np.ndarray, name) -> FieldStop:
+    """A circular field stop from the region's rim pixels ``pts`` (n, 2) px, off the frame
+    edge: a robust circle fit, refined to the half-way crossing of the edge."""
+    h, w = peak.shape
     cx, cy, r, _ = _robust_circle(pts[:, 0], pts[:, 1])
     if not (math.isfinite(r) and r >= _MIN_RADIUS_FRACTION * min(h, w)):
         raise VideoError(f"{name}: no field stop found: the bright region is not a disc "
-                         f"(fitted radius {r:.1f} px in a {w}x{h} px frame)")
+                         f"(fitted radius {r:.1f} px in a {w}x{h} px frame); {_HOW_TO_GIVE_A_MASK}")
 
     # Contour points are the centres of the outermost bright pixels at a low threshold; refine
     # to the half-way crossing of the edge, which is where a symmetric blur leaves the true rim.
@@ -307,12 +554,42 @@ def detect_field_stop(peak: np.ndarray, name: str | os.PathLike = "image") -> Fi
             cx, cy, r = cx2, cy2, r2
 
     disc = FieldStop(cx, cy, r).mask(w, h) > 0
-    blob = component > 0
+    blob = region > 0
     iou = float((disc & blob).sum()) / float(max((disc | blob).sum(), 1))
     if iou < _MIN_IOU:
         raise VideoError(f"{name}: no field stop found: the bright region is not a disc (a circle "
-                         f"fits it with intersection-over-union {iou:.2f} < {_MIN_IOU})")
-    return FieldStop(cx, cy, r)
+                         f"fits it with intersection-over-union {iou:.2f} < {_MIN_IOU}); "
+                         f"{_HOW_TO_GIVE_A_MASK}")
+    clipped = cx - r < -0.5 or cy - r < -0.5 or cx + r > w - 0.5 or cy + r > h - 0.5
+    return FieldStop(cx, cy, r, "clipped_circle" if clipped else "circle")
+
+
+def _outline(rx: np.ndarray, ry: np.ndarray, region: np.ndarray, name, w: int, h: int) -> FieldStop:
+    """A field of any outline from its rim points in ray order: a polygon of few corners when
+    the rim is one, else the rim itself (lightly simplified)."""
+    if len(rx) < 16:
+        raise VideoError(f"{name}: no field stop found: too few points of its rim have a clear "
+                         f"edge; {_HOW_TO_GIVE_A_MASK}")
+    rim = np.column_stack([rx, ry]).astype(np.float32).reshape(-1, 1, 2)
+    shape, outline = "outline", cv2.approxPolyDP(rim, 0.5, closed=True).reshape(-1, 2)
+    corners = cv2.approxPolyDP(rim, _POLYGON_EPS_PX, closed=True).reshape(-1, 2)
+    if len(corners) <= _POLYGON_MAX_VERTICES and cv2.isContourConvex(corners.reshape(-1, 1, 2)):
+        # straight sides between corners: the polygon through its corners, if the rim agrees
+        err = cv2.pointPolygonTest  # signed distance of each rim point to the polygon
+        dev = np.abs([err(corners.reshape(-1, 1, 2), (float(x), float(y)), True) for x, y in rim[:, 0]])
+        if np.percentile(dev, 95) <= _POLYGON_EPS_PX:
+            shape, outline = "polygon", corners
+    stop = FieldStop.from_outline(outline.astype(np.float64), shape, w, h)
+    raster = stop.mask(w, h) > 0
+    hull = cv2.convexHull(outline.astype(np.float32))
+    solidity = float(raster.sum()) / max(cv2.contourArea(hull), 1.0)
+    iou = float((raster & (region > 0)).sum()) / float(max((raster | (region > 0)).sum(), 1))
+    if solidity < _MIN_SOLIDITY or iou < _MIN_IOU:
+        raise VideoError(f"{name}: no field stop found: the bright region is no scope's field of "
+                         f"view (solidity {solidity:.2f}, min {_MIN_SOLIDITY}; its outline explains "
+                         f"it with intersection-over-union {iou:.2f}, min {_MIN_IOU}); "
+                         f"{_HOW_TO_GIVE_A_MASK}")
+    return stop
 
 
 # ------------------------------------------------------------------------------- per frame
@@ -341,8 +618,9 @@ def _clear_old_frames(out_dir: Path) -> None:
 
 def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, stride: int = 2,
                    image_format: str = "jpg", jpeg_quality: int = 95, mask_erode_px: int = 3,
-                   *, mask_path: str | os.PathLike | None = None, threads: int = 1) -> pa.Table:
-    """Sample every ``stride``-th frame of a video, find its field stop and score each frame.
+                   *, mask_path: str | os.PathLike | None = None,
+                   given_mask: str | os.PathLike | None = None, threads: int = 1) -> pa.Table:
+    """Sample every ``stride``-th frame of a video, find its field of view and score each frame.
 
     Parameters
     ----------
@@ -358,11 +636,14 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
     jpeg_quality : int
         0-100, for jpg.
     mask_erode_px : int
-        The mask is the field-stop circle shrunk by this many pixels, so that the blurred rim
+        The mask is the field of view shrunk by this many pixels, so that the blurred rim
         yields no image features.
     mask_path : path-like, optional
         Where to write the mask (PNG, 255 inside, 0 outside). Not written when ``None``; the
-        circle is in the table's metadata either way. Keep it outside ``out_dir``.
+        shape is in the table's metadata either way. Keep it outside ``out_dir``.
+    given_mask : path-like, optional
+        The field of view as a mask image at the video's size (white inside, see
+        :func:`read_mask`), used instead of detecting it; eroded by ``mask_erode_px`` as well.
     threads : int
         Decoder threads.
 
@@ -387,9 +668,13 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
             Mean grey level (0-255) inside the same pixels.
 
         Schema metadata (UTF-8 JSON values; read them with :func:`frames_metadata`): ``fps``,
-        ``stride``, ``n_source_frames``, ``width``, ``height`` (px), ``mask_cx``, ``mask_cy``,
-        ``mask_r`` (the field-stop circle in px, before erosion), ``mask_erode_px``,
-        ``image_format``, ``video`` (the source file name).
+        ``stride``, ``n_source_frames``, ``width``, ``height`` (px), ``mask_shape`` (see
+        :class:`FieldStop`), ``mask_cx``, ``mask_cy``, ``mask_r`` (the circle in px, before
+        erosion; for an outline its centroid and equal-area radius), ``mask_outline`` (outlines
+        only: ``[[x, y], ...]`` px), ``mask_source`` (``detected`` or the given mask's path),
+        ``mask_erode_px``, ``crop_x0``, ``crop_y0``, ``scale`` (the mapping from source-video
+        pixels to the written frames' pixels, ``x_work = (x_src - crop_x0) * scale``, likewise
+        for y), ``image_format``, ``video`` (the source file name).
 
     Raises
     ------
@@ -415,17 +700,21 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         raise ValueError(f"mask_erode_px must be >= 0, got {mask_erode_px!r}")
     stride = int(stride)
 
-    n_frames, fps, peak = _scan(video_path, stride, threads)
+    n_frames, fps, peak, floor = _scan(video_path, stride, threads)
     height, width = peak.shape
-    stop = detect_field_stop(peak, name=video_path)
-    logger.info("%s: %d frames at %.3f fps, %dx%d px; field stop centre (%.2f, %.2f) px, "
-                "radius %.2f px", video_path, n_frames, fps, width, height, stop.cx, stop.cy, stop.r)
+    if given_mask is not None:
+        stop = read_mask(given_mask, width, height)
+    else:
+        stop = detect_field_stop(peak, name=video_path, floor=floor)
+    logger.info("%s: %d frames at %.3f fps, %dx%d px; field of view (%s%s) centre (%.2f, %.2f) px, "
+                "radius %.2f px", video_path, n_frames, fps, width, height, stop.shape,
+                "" if stop.is_circle else f", {len(stop.outline)} vertices", stop.cx, stop.cy, stop.r)
     mask = stop.mask(width, height, mask_erode_px)
     # One pixel more for the statistics: the 3x3 Laplacian must not reach the rim.
     inner = stop.mask(width, height, mask_erode_px + 1) > 0
     if not inner.any():
-        raise VideoError(f"{video_path}: the field stop (radius {stop.r:.1f} px) leaves no pixels "
-                         f"after eroding by {mask_erode_px} px")
+        raise VideoError(f"{video_path}: the field of view (radius {stop.r:.1f} px) leaves no "
+                         f"pixels after eroding by {mask_erode_px} px")
     if mask_path is not None:
         atomic_write_image(mask_path, mask)
 
@@ -460,9 +749,10 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
                          "the first; the file is not read consistently")
 
     meta = {"fps": fps, "stride": stride, "n_source_frames": n_frames, "width": width,
-            "height": height, "mask_cx": stop.cx, "mask_cy": stop.cy, "mask_r": stop.r,
-            "mask_erode_px": int(mask_erode_px), "image_format": image_format,
-            "video": video_path.name}
+            "height": height, **stop.metadata(),
+            "mask_source": "detected" if given_mask is None else str(given_mask),
+            "mask_erode_px": int(mask_erode_px), "crop_x0": 0.0, "crop_y0": 0.0, "scale": 1.0,
+            "image_format": image_format, "video": video_path.name}
     schema = pa.schema([("frame", pa.int64()), ("t_s", pa.float64()), ("file", pa.string()),
                         ("sharpness", pa.float64()), ("brightness", pa.float64())],
                        metadata={k: json.dumps(v) for k, v in meta.items()})
@@ -497,13 +787,15 @@ def frames_metadata(table_or_path) -> dict:
 
 def main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
          table_path: str | os.PathLike, mask_path: str | os.PathLike, conf: dict | None = None,
-         threads: int = 1) -> Path:
+         threads: int = 1, given_mask: str | os.PathLike | None = None) -> Path:
     """Run the stage: frames into ``image_dir``, the mask to ``mask_path``, the table to ``table_path``.
 
     Parameters
     ----------
     conf : dict, optional
         Overrides of :data:`default_conf` (the workflow passes config ``frames``).
+    given_mask : path-like, optional
+        The field-of-view mask to use instead of detecting it (see :func:`read_mask`).
 
     Returns
     -------
@@ -516,7 +808,8 @@ def main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
     if unknown:
         raise ValueError(f"unknown frames option(s): {', '.join(sorted(unknown))}")
     table_path = Path(table_path)
-    table = extract_frames(video_path, image_dir, mask_path=mask_path, threads=threads, **conf)
+    table = extract_frames(video_path, image_dir, mask_path=mask_path, given_mask=given_mask,
+                           threads=threads, **conf)
     where = table_path.resolve().parent
     extra = {"image_dir": os.path.relpath(Path(image_dir).resolve(), where),
              "mask_file": os.path.relpath(Path(mask_path).resolve(), where)}
@@ -536,6 +829,9 @@ def _parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--jpeg-quality", type=int, default=default_conf["jpeg_quality"])
     p.add_argument("--mask-erode-px", type=int, default=default_conf["mask_erode_px"])
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--mask", type=Path, default=None,
+                   help="field-of-view mask (PNG at the video's size, white inside) instead of "
+                        "detecting the field")
     return p.parse_args(argv)
 
 
@@ -547,7 +843,7 @@ def cli(argv=None) -> int:
             "jpeg_quality": args.jpeg_quality, "mask_erode_px": args.mask_erode_px}
     try:
         main(args.video, args.out / "images", args.out / "frames.parquet", args.out / "mask.png",
-             conf, threads=args.threads)
+             conf, threads=args.threads, given_mask=args.mask)
     except VideoError as e:
         logger.error("%s", e)
         return 2

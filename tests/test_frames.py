@@ -171,6 +171,188 @@ def test_detect_field_stop_rejects_non_discs():
         detect_field_stop(bar, name="bar.mp4")
 
 
+# ------------------------------------------------- fields of other shapes, overlays, masks
+def shape_coverage(width, height, inside, ss=4):
+    """Fraction of each pixel for which ``inside(x, y)`` (arrays of px) holds, by supersampling."""
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    return sum(inside(x + dx, y + dy) for dy in off for dx in off) / ss**2
+
+
+def octagon(cx, cy, r):
+    """Regular octagon of circumradius r with flat top and bottom; inside test, vertices."""
+    ang = np.deg2rad(22.5 + 45 * np.arange(8))
+    verts = np.column_stack([cx + r * np.cos(ang), cy + r * np.sin(ang)])
+    apothem = r * np.cos(np.deg2rad(22.5))
+    normals = np.deg2rad(45 * np.arange(8))
+
+    def inside(x, y):
+        return np.all([(x - cx) * np.cos(a) + (y - cy) * np.sin(a) <= apothem for a in normals],
+                      axis=0)
+    return inside, verts
+
+
+def rounded_square(cx, cy, half, corner):
+    def inside(x, y):
+        dx = np.maximum(np.abs(x - cx) - (half - corner), 0)
+        dy = np.maximum(np.abs(y - cy) - (half - corner), 0)
+        return dx * dx + dy * dy <= corner * corner
+    return inside
+
+
+def write_field_video(path, cov, n_frames=12, overlay=True, fold=None, seed=1):
+    """A moving texture seen through the field ``cov`` (h, w) on black, with a tower's static
+    text overlay and a timestamp that changes every frame (both outside the field) when
+    ``overlay``, and optionally a dark band ``fold`` = (x0, x1) across the field that never
+    changes (a fold the scope never looked into)."""
+    height, width = cov.shape
+    rng = np.random.default_rng(seed)
+    tex = rng.integers(60, 256, size=(height // 4 + n_frames, width // 4 + n_frames)).astype(np.uint8)
+    tex = cv2.resize(tex, None, fx=4, fy=4, interpolation=cv2.INTER_NEAREST).astype(np.float64)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (width, height))
+    for i in range(n_frames):
+        img = tex[i:i + height, 2 * i:2 * i + width].copy()
+        if fold is not None:
+            img[:, fold[0]:fold[1]] = 8
+        img = np.clip(img * cov, 0, 255).astype(np.uint8)
+        if overlay:
+            cv2.putText(img, "PAT 0042 CALYX", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, 255, 1)
+            cv2.putText(img, f"00:00:{i:02d}", (width - 70, height - 6),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, 255, 1)
+        writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    return path
+
+
+def _iou(a, b):
+    return float((a & b).sum()) / float((a | b).sum())
+
+
+def test_octagonal_field_beside_overlays(tmp_path):
+    inside, verts = octagon(160.3, 121.7, 100.0)
+    cov = shape_coverage(320, 240, inside)
+    path = write_field_video(tmp_path / "octagon.mp4", cov)
+    table = extract_frames(path, tmp_path / "images", stride=1, mask_path=tmp_path / "mask.png",
+                           mask_erode_px=0)
+    meta = frames_metadata(table)
+    assert meta["mask_shape"] == "polygon" and len(meta["mask_outline"]) == 8
+    # every corner within 1.5 px of a true corner
+    got = np.array(meta["mask_outline"])
+    assert np.hypot(*(got[:, None, :] - verts[None, :, :]).transpose(2, 0, 1)).min(axis=1).max() < 1.5
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert _iou(mask, cov > 0.5) > 0.98
+    assert not mask[:20, :120].any() and not mask[-20:, -75:].any()   # no overlay in the mask
+
+
+def test_rounded_square_field(tmp_path):
+    cov = shape_coverage(320, 240, rounded_square(158.0, 118.0, 95.0, 25.0))
+    path = write_field_video(tmp_path / "square.mp4", cov)
+    table = extract_frames(path, tmp_path / "images", stride=1, mask_path=tmp_path / "mask.png",
+                           mask_erode_px=0)
+    meta = frames_metadata(table)
+    assert meta["mask_shape"] == "outline"
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert _iou(mask, cov > 0.5) > 0.98
+
+
+def test_circle_with_a_flattened_edge_is_an_outline(tmp_path):
+    # an undistorted video: the circle's top cut by a curved (concave) border
+    def inside(x, y):
+        return ((x - 160) ** 2 + (y - 125) ** 2 <= 105**2) & (y >= 40 + 2e-4 * (x - 160) ** 2 * 10)
+    cov = shape_coverage(320, 240, inside)
+    path = write_field_video(tmp_path / "cut.mp4", cov)
+    table = extract_frames(path, tmp_path / "images", stride=1, mask_path=tmp_path / "mask.png",
+                           mask_erode_px=0)
+    assert frames_metadata(table)["mask_shape"] == "outline"
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert _iou(mask, cov > 0.5) > 0.98
+
+
+def test_a_dark_fold_across_the_field_does_not_cut_it(tmp_path):
+    cov = disc_coverage(240, 200, 121.4, 98.6, 85.0)
+    path = write_field_video(tmp_path / "fold.mp4", cov, overlay=False, fold=(130, 150))
+    meta = frames_metadata(extract_frames(path, tmp_path / "images", stride=1))
+    assert meta["mask_shape"] == "circle"
+    assert math.hypot(meta["mask_cx"] - 121.4, meta["mask_cy"] - 98.6) < 1.0
+    assert abs(meta["mask_r"] - 85.0) < 1.0
+
+
+def test_circle_cut_by_the_frame_edge_is_a_clipped_circle(tmp_path):
+    path = write_disc_video(tmp_path / "wide.mp4", n_frames=10, width=128, height=96, cx=64.0,
+                            cy=48.0, r=60.0)
+    meta = frames_metadata(extract_frames(path, tmp_path / "images", stride=2))
+    assert meta["mask_shape"] == "clipped_circle" and "mask_outline" not in meta
+    assert (meta["crop_x0"], meta["crop_y0"], meta["scale"]) == (0.0, 0.0, 1.0)
+
+
+def test_outline_mask_erosion_is_by_distance():
+    inside, verts = octagon(50.0, 50.0, 40.0)
+    stop = FieldStop.from_outline(verts, "polygon", 101, 101)
+    full, eroded = stop.mask(101, 101) > 0, stop.mask(101, 101, erode_px=5) > 0
+    assert _iou(full, inside(*np.mgrid[0:101, 0:101][::-1].astype(float))) > 0.97
+    dist = cv2.distanceTransform(full.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    assert eroded.sum() < full.sum() and (dist[eroded] >= 5.5).all()
+    assert eroded[50, 50] and not eroded[50, 50 + 35]     # apothem 37: 2 px short of the rim
+
+
+def test_given_mask_wins_over_detection(tmp_path):
+    cov = disc_coverage(160, 120, 80.0, 60.0, 50.0)
+    path = write_field_video(tmp_path / "v.mp4", cov, overlay=False)
+    given = np.zeros((120, 160), np.uint8)
+    cv2.rectangle(given, (40, 30), (119, 89), 255, thickness=-1)
+    cv2.imwrite(str(tmp_path / "given.png"), given)
+    table = extract_frames(path, tmp_path / "images", stride=1, mask_path=tmp_path / "mask.png",
+                           mask_erode_px=2, given_mask=tmp_path / "given.png")
+    meta = frames_metadata(table)
+    assert meta["mask_shape"] == "given" and meta["mask_source"] == str(tmp_path / "given.png")
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    expect = np.zeros_like(mask)
+    expect[32:88, 42:118] = True                          # the rectangle shrunk by 2 px
+    assert (mask == expect).all()
+
+
+def test_given_mask_of_another_size_is_refused(tmp_path):
+    path = write_field_video(tmp_path / "v.mp4", disc_coverage(160, 120, 80.0, 60.0, 50.0),
+                             n_frames=4, overlay=False)
+    cv2.imwrite(str(tmp_path / "small.png"), np.full((60, 80), 255, np.uint8))
+    with pytest.raises(VideoError, match="small.png: the mask is 80x60 px but the video is 160x120"):
+        extract_frames(path, tmp_path / "images", given_mask=tmp_path / "small.png")
+    with pytest.raises(VideoError, match="nothing.png: the field-of-view mask cannot be read"):
+        extract_frames(path, tmp_path / "images", given_mask=tmp_path / "nothing.png")
+
+
+@pytest.mark.parametrize("shape, area", [
+    ("circle", math.pi * 60**2),
+    ("octagon", 2 * math.sqrt(2) * 60**2),
+    ("rounded_square", 120**2 - (4 - math.pi) * 15**2),
+])
+def test_tower_field_shapes_have_their_area(shape, area):
+    from calyxcheck.synth.tower import field_coverage
+
+    cov = field_coverage(shape, 200, 160, 99.5, 80.2, 60.0)
+    assert cov.sum() == pytest.approx(area, rel=0.002)
+
+
+def test_towerized_video_keeps_its_picture_inside_an_octagon(tmp_path):
+    from calyxcheck.synth.tower import towerize
+
+    src = write_disc_video(tmp_path / "src.mp4", n_frames=6, width=96, height=96, cx=47.5,
+                           cy=47.5, r=46.0)
+    truth = towerize(src, tmp_path / "tower.mp4", shape="octagon", size=(480, 270), max_frames=6)
+    assert truth["n_frames"] == 6 and not (truth["overlay"] & (truth["coverage"] > 0)).any()
+    meta = frames_metadata(extract_frames(tmp_path / "tower.mp4", tmp_path / "images", stride=1,
+                                          mask_path=tmp_path / "mask.png", mask_erode_px=0))
+    assert (meta["width"], meta["height"]) == (480, 270) and meta["mask_shape"] == "polygon"
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    assert _iou(mask, truth["coverage"] >= 0.5) > 0.97 and not (mask & truth["overlay"]).any()
+
+
+def test_no_field_error_says_how_to_give_a_mask(tmp_path):
+    path = write_disc_video(tmp_path / "black.mp4", n_frames=6, gain=0.0)
+    err = _raises_naming(path, "no field stop found")
+    assert "mask_path column" in str(err) and "calibration.scopes.<scope>.mask" in str(err)
+
+
 # ------------------------------------------------------------------------------- quality
 def test_blurred_frames_are_less_sharp(extracted):
     table, _ = extracted
