@@ -233,7 +233,8 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
     ----------
     samples_path : path-like
         ``videos.tsv``: ``video_id, phantom_id, role, operator_id, speed, guidance,
-        session_date, scope_id, path`` and optionally ``em_path``; extra columns pass through.
+        session_date, scope_id, path`` and optionally ``em_path`` and ``mask_path``; extra
+        columns pass through.
     phantoms_path : path-like
         ``phantoms.tsv``: ``phantom_id, ct_path, calyx_table``.
     config : mapping
@@ -250,8 +251,8 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
     -------
     videos : dict
         ``video_id -> row`` in sheet order. A row is a ``dict`` of the sheet's cells (strings)
-        with ``path`` made absolute, ``em_path`` absolute or ``None``, and ``line`` (int, the
-        row's line in the sheet).
+        with ``path`` made absolute, ``em_path`` and ``mask_path`` absolute or ``None``, and
+        ``line`` (int, the row's line in the sheet).
     phantoms : dict
         ``phantom_id -> row`` in sheet order, with ``ct_path`` and ``calyx_table`` absolute and
         ``line`` added.
@@ -320,6 +321,11 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
                 problems.add(samples_path, line, f"video file not found: {row['path']}", ident)
         em = row.get("em_path") or ""
         row["em_path"] = _resolve(em, samples_path.parent) if em else None
+        mask = row.get("mask_path") or ""
+        row["mask_path"] = _resolve(mask, samples_path.parent) if mask else None
+        if mask and check_files and not Path(row["mask_path"]).is_file():
+            problems.add(samples_path, line, f"mask_path: field-of-view mask not found: "
+                         f"{row['mask_path']}", ident)
         if vid not in videos:
             videos[vid] = row
 

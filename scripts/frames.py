@@ -16,4 +16,5 @@ run_logged(
     mask_path=snakemake.output.mask,  # noqa: F821
     conf=dict(snakemake.params.items()),  # noqa: F821
     threads=snakemake.threads,  # noqa: F821
+    given_mask=(snakemake.input.given_mask or [None])[0] if "given_mask" in snakemake.input.keys() else None,  # noqa: F821
 )

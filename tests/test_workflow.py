@@ -319,8 +319,37 @@ def test_run_frames(ran):
         meta = frames_metadata(out / "frames.parquet")
         assert meta["stride"] == STRIDE and meta["n_source_frames"] == n
         assert abs(meta["mask_r"] - 44.2) < 2.0
-        assert (ran / "results" / "logs" / "frames" / f"{video}.log").read_text().count("field stop") == 1
+        assert meta["mask_shape"] == "circle" and meta["mask_source"] == "detected"
+        assert (ran / "results" / "logs" / "frames" / f"{video}.log").read_text().count("field of view") == 1
         assert (ran / "results" / "benchmarks" / "frames" / f"{video}.tsv").is_file()
+
+
+def test_given_masks_of_the_scope_and_of_the_sheet(tmp_path):
+    """calibration.scopes.<id>.mask is used for the scope's videos, a sheet's mask_path wins."""
+    import cv2
+
+    scope_mask, own_mask = np.zeros((104, 112), np.uint8), np.zeros((104, 112), np.uint8)
+    cv2.circle(scope_mask, (56, 52), 40, 255, -1)
+    cv2.rectangle(own_mask, (20, 20), (90, 80), 255, -1)
+    (tmp_path / "data").mkdir()
+    cv2.imwrite(str(tmp_path / "data" / "scope_mask.png"), scope_mask)
+    cv2.imwrite(str(tmp_path / "data" / "q1_mask.png"), own_mask)
+    rows = [r + [m] for r, m in zip(VIDEO_ROWS, ["", "q1_mask.png"])]
+    make_cohort(tmp_path, rows=rows, extra_config={"calibration": {"scopes": {"scope-A": {
+        "images": "data/calibration/scope-A", "mask": "data/scope_mask.png"}}}})
+    write_tsv(tmp_path / "data" / "videos.tsv", HEADER + ["mask_path"], rows)
+    proc = snakemake(tmp_path, "--cores", "1", until=("--until", "frames"))
+    assert proc.returncode == 0, output(proc)
+    for video, given, expect in (("ref.1", "scope_mask.png", scope_mask), ("q1", "q1_mask.png", own_mask)):
+        meta = frames_metadata(tmp_path / "results" / "frames" / video / "frames.parquet")
+        assert meta["mask_shape"] == "given" and meta["mask_source"].endswith(given)
+        written = cv2.imread(str(tmp_path / "results" / "frames" / video / "mask.png"), 0) > 0
+        # the given mask shrunk by mask_erode_px (3): inside it, and most of it
+        assert not (written & (expect == 0)).any() and written.sum() > 0.8 * (expect > 0).sum()
+    # a missing mask is named before any job runs
+    (tmp_path / "data" / "q1_mask.png").unlink()
+    proc = snakemake(tmp_path, "-n", until=("--until", "frames"))
+    assert proc.returncode != 0 and "mask_path: field-of-view mask not found" in output(proc)
 
 
 def test_dry_run_after_run_plans_nothing(ran):

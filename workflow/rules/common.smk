@@ -48,8 +48,14 @@ SAMPLES_TSV = abspath(config["samples"])
 PHANTOMS_TSV = abspath(config["phantoms"])
 ANNOTATIONS_TSV = abspath(config["annotations"])
 GROUND_TRUTH_DIR = abspath(config["ground_truth"])
+# calibration.scopes.<id>: the image folder, or {images: folder, mask: field-of-view mask}
 CALIBRATION_DIRS = {
-    scope: abspath(folder) for scope, folder in config["calibration"]["scopes"].items()
+    scope: abspath(entry["images"] if isinstance(entry, dict) else entry)
+    for scope, entry in config["calibration"]["scopes"].items()
+}
+SCOPE_MASKS = {
+    scope: abspath(entry["mask"]) for scope, entry in config["calibration"]["scopes"].items()
+    if isinstance(entry, dict) and entry.get("mask")
 }
 
 try:
@@ -76,6 +82,17 @@ wildcard_constraints:
 def video_file(wildcards):
     """The source video of one video_id."""
     return VIDEOS[wildcards.video]["path"]
+
+
+def given_mask(wildcards):
+    """The field-of-view mask given for a video (its sheet's mask_path, else its scope's mask
+    in the config), or none: the frames stage then detects the field."""
+    row = VIDEOS[wildcards.video]
+    mask = row.get("mask_path") or SCOPE_MASKS.get(row["scope_id"])
+    if mask and not Path(mask).is_file():
+        raise WorkflowError(f"calibration.scopes.{row['scope_id']}.mask: field-of-view mask not "
+                            f"found: {mask}")
+    return [mask] if mask else []
 
 
 def frames_table(video):

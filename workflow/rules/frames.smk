@@ -1,11 +1,12 @@
 # Stage 'frames': each video -> stride-sampled frame images (the images/ folder), the endoscope's
 # field-stop mask (mask.png) and the frame table (frames.parquet: frame, t_s, file, sharpness,
-# brightness; fps, size and mask circle in its metadata). See calyxcheck/frames.py.
+# brightness; fps, size and the field-of-view shape in its metadata). See calyxcheck/frames.py.
 
 
 rule frames:
     input:
         video=video_file,
+        given_mask=given_mask,  # sheet mask_path or calibration.scopes.<id>.mask; none: detect
     output:
         # Only frame images go in images/ (it is COLMAP's image folder later on); as a
         # directory() output it is removed whole when the job fails or is rerun.

@@ -163,14 +163,26 @@ properties:
             default: DICT_4X4_50
       scopes:
         description: >-
-          Map scope_id -> folder of ChArUco calibration images taken with that scope. Every
-          scope_id in the video sheet needs an entry.
+          Map scope_id -> the folder of ChArUco calibration images taken with that scope, or
+          {images: folder, mask: field-of-view mask}. The mask (a PNG at the videos' size, white
+          inside) is used for that scope's videos instead of detecting the field of view; a
+          video's own mask_path in the sheet wins over it. Every scope_id in the video sheet
+          needs an entry.
         type: object
         minProperties: 1
         propertyNames:
           $ref: "#/$defs/id"
         additionalProperties:
-          $ref: "#/$defs/path"
+          oneOf:
+            - $ref: "#/$defs/path"
+            - type: object
+              additionalProperties: false
+              required: [images]
+              properties:
+                images:
+                  $ref: "#/$defs/path"
+                mask:
+                  $ref: "#/$defs/path"
       min_views:
         description: Fewest images in which the board must be found for a calibration to count.
         type: integer

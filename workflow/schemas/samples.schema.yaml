@@ -53,5 +53,12 @@ properties:
     description: Optional EM-tracker track (TSV); empty when the video has none.
     type: string
     default: ""
+  mask_path:
+    description: >-
+      Optional field-of-view mask of this video (a PNG at the video's size, white inside), used
+      instead of detecting the field; empty: the scope's mask (config calibration.scopes), else
+      detection.
+    type: string
+    default: ""
 
 required: [video_id, phantom_id, role, operator_id, speed, guidance, session_date, scope_id, path]
