@@ -19,3 +19,4 @@ frames:
   image_format: jpg     # jpg | png
   jpeg_quality: 95      # 0-100
   mask_erode_px: 3      # shrink the field-stop circle by this many px for the mask
+  max_size: 640         # working resolution (longest side, px): larger videos are cropped to the field and resized; 0: own size

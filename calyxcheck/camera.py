@@ -100,6 +100,17 @@ class Camera:
                       (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
                       self.dist, self.mask_radius * min(sx, sy))
 
+    def cropped(self, crop_x0: float, crop_y0: float, scale: float, width: int,
+                height: int) -> "Camera":
+        """The same lens seen through a crop and a resize: ``x_work = (x_src - crop_x0) * scale``
+        (likewise y) in COLMAP's continuous pixel coordinates (pixel ``i`` spans ``[i, i + 1)``),
+        which is how :func:`calyxcheck.frames.extract_frames` writes working frames.
+        ``width, height``: the working image size in px."""
+        s = float(scale)
+        return Camera(int(width), int(height), self.fx * s, self.fy * s,
+                      (self.cx + 0.5 - crop_x0) * s - 0.5, (self.cy + 0.5 - crop_y0) * s - 0.5,
+                      self.dist, self.mask_radius * s)
+
     # ------------------------------------------------------------------ distortion
     def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
         """(n, 2) undistorted normalized coords -> (n, 2) distorted normalized coords."""
@@ -152,6 +163,52 @@ class Camera:
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         r = self.mask_radius if self.mask_radius > 0 else np.inf
         return (u - self.cx) ** 2 + (v - self.cy) ** 2 <= r * r
+
+
+# ---------------------------------------------------------------------- working images
+def working_camera(camera: Camera, frames_meta: dict, name: str = "the calibration") -> Camera:
+    """The calibrated camera of the frames that the frames stage wrote: every stage that pairs
+    intrinsics with frames goes through here.
+
+    Two steps, both exact:
+
+    1. A calibration at another size than the video (calibration images are often taken at
+       another resolution) is rescaled to the video's size (:meth:`Camera.scaled`); the two
+       must have the same aspect ratio.
+    2. The frames stage's crop and resize (``crop_x0``, ``crop_y0``, ``scale`` in the frame
+       table's metadata) are applied (:meth:`Camera.cropped`).
+
+    Parameters
+    ----------
+    camera : Camera
+        As calibrated, at the calibration images' size.
+    frames_meta : dict
+        :func:`calyxcheck.frames.frames_metadata` of the video's frame table: ``width``,
+        ``height`` (working px) and, when the frames were cropped or resized,
+        ``source_width``, ``source_height``, ``crop_x0``, ``crop_y0``, ``scale``.
+    name : str
+        What to call the calibration in errors (its file).
+
+    Raises
+    ------
+    ValueError
+        The calibration and the video have different aspect ratios.
+    """
+    w, h = int(frames_meta["width"]), int(frames_meta["height"])
+    sw = int(frames_meta.get("source_width", w))
+    sh = int(frames_meta.get("source_height", h))
+    if (camera.width, camera.height) != (sw, sh):
+        if abs(sw / sh - camera.width / camera.height) > 1e-3:
+            video = frames_meta.get("video", "the video")
+            raise ValueError(f"{name}: calibrated at {camera.width}x{camera.height} px but "
+                             f"{video} is {sw}x{sh} px, another aspect ratio; calibrate with "
+                             "images of the videos' own size (or aspect ratio)")
+        camera = camera.scaled(sw, sh)
+    x0, y0 = float(frames_meta.get("crop_x0", 0.0)), float(frames_meta.get("crop_y0", 0.0))
+    s = float(frames_meta.get("scale", 1.0))
+    if (x0, y0, s, w, h) == (0.0, 0.0, 1.0, sw, sh):
+        return camera
+    return camera.cropped(x0, y0, s, w, h)
 
 
 # ---------------------------------------------------------------------- poses

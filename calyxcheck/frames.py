@@ -55,6 +55,7 @@ default_conf = {
     "image_format": "jpg",  # jpg | png
     "jpeg_quality": 95,    # 0-100, jpg only
     "mask_erode_px": 3,    # shrink the field-stop circle by this many pixels for the mask
+    "max_size": 640,       # working resolution: longest side in px (0: the video's own)
 }
 
 # Below this spread (grey levels, 1st to 99th percentile of the per-pixel maximum) there is no
@@ -148,6 +149,24 @@ class FieldStop:
             meta["mask_outline"] = [[round(float(x), 2), round(float(y), 2)] for x, y in self.outline]
         return meta
 
+    def transformed(self, crop_x0: float, crop_y0: float, scale: float) -> FieldStop:
+        """The shape in working pixels, ``x_work = (x_src - crop_x0) * scale`` in continuous
+        pixel coordinates (see :class:`Crop`)."""
+        def f(x, x0):
+            return (x + 0.5 - x0) * scale - 0.5
+        return FieldStop(f(self.cx, crop_x0), f(self.cy, crop_y0), self.r * scale, self.shape,
+                         tuple((f(x, crop_x0), f(y, crop_y0)) for x, y in self.outline))
+
+    def bounds(self, width: int, height: int) -> tuple[float, float, float, float]:
+        """``(x_min, y_min, x_max, y_max)`` px of the shape, inside the frame."""
+        if self.is_circle:
+            box = (self.cx - self.r, self.cy - self.r, self.cx + self.r, self.cy + self.r)
+        else:
+            o = np.asarray(self.outline, np.float64)
+            box = (o[:, 0].min(), o[:, 1].min(), o[:, 0].max(), o[:, 1].max())
+        return (max(box[0], 0.0), max(box[1], 0.0), min(box[2], width - 1.0),
+                min(box[3], height - 1.0))
+
     @classmethod
     def from_outline(cls, outline: np.ndarray, shape: str, width: int, height: int) -> FieldStop:
         """An outline shape, (n, 2) float px vertices in order; centroid and equal-area radius
@@ -159,6 +178,65 @@ class FieldStop:
         return cls(float(m["m10"] / m["m00"]), float(m["m01"] / m["m00"]),
                    float(math.sqrt(m["m00"] / math.pi)), shape,
                    tuple((float(x), float(y)) for x, y in np.asarray(outline)))
+
+
+@dataclass(frozen=True)
+class Crop:
+    """How working frames come from source frames: cut ``[x0, x0 + w / scale) x [y0, y0 +
+    h / scale)`` out of the source and resize it by ``scale`` to ``width x height`` px.
+
+    The mapping is ``x_work = (x_src - x0) * scale`` (likewise y) in continuous pixel
+    coordinates, where pixel ``i`` spans ``[i, i + 1)`` (COLMAP's convention; in OpenCV's, where
+    pixel centres are integers, ``x_work + 0.5 = (x_src + 0.5 - x0) * scale``).
+    :func:`calyxcheck.camera.working_camera` applies the same mapping to the intrinsics.
+    """
+
+    x0: int
+    y0: int
+    scale: float
+    width: int
+    height: int
+
+    @property
+    def identity(self) -> bool:
+        return self.x0 == 0 and self.y0 == 0 and self.scale == 1.0
+
+    def apply(self, frame: np.ndarray) -> np.ndarray:
+        """A source frame (h, w[, c]) -> the working frame (height, width[, c]), same dtype.
+
+        The source is low-pass filtered (Gaussian, sigma ``0.5 * sqrt(1 / scale**2 - 1)``
+        source px, which leaves the result's own pixel blur) before it is resampled bilinearly
+        by the exact affine map, so that neither aliasing nor a rounding of the size shifts the
+        geometry the calibrated camera describes.
+        """
+        if self.identity:
+            return frame
+        s = self.scale
+        x1 = min(frame.shape[1], self.x0 + int(math.ceil(self.width / s)) + 2)
+        y1 = min(frame.shape[0], self.y0 + int(math.ceil(self.height / s)) + 2)
+        sub = frame[self.y0:y1, self.x0:x1]
+        if s < 1.0:
+            sub = cv2.GaussianBlur(sub, (0, 0), 0.5 * math.sqrt(1.0 / (s * s) - 1.0))
+        m = np.array([[s, 0.0, 0.5 * s - 0.5], [0.0, s, 0.5 * s - 0.5]])
+        return cv2.warpAffine(sub, m, (self.width, self.height), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def working_crop(stop: FieldStop, width: int, height: int, max_size: int) -> Crop:
+    """The crop and scale of the working frames: none when the video's longest side is at most
+    ``max_size`` (or ``max_size`` is 0), else the field's bounding box (2 px margin, corners on
+    an 8 px grid so that videos of one scope whose detected fields differ by a pixel share
+    their crop) scaled so that its longest side is ``max_size`` px."""
+    if max_size <= 0 or max(width, height) <= max_size:
+        return Crop(0, 0, 1.0, width, height)
+    bx0, by0, bx1, by1 = stop.bounds(width, height)
+    x0 = max(int(math.floor((bx0 - 2) / 8)) * 8, 0)
+    y0 = max(int(math.floor((by0 - 2) / 8)) * 8, 0)
+    x1 = min(int(math.ceil((bx1 + 3) / 8)) * 8, width)
+    y1 = min(int(math.ceil((by1 + 3) / 8)) * 8, height)
+    side = max(x1 - x0, y1 - y0)
+    s = min(max_size / side, 1.0)
+    return Crop(x0, y0, s, max(int(round((x1 - x0) * s)), 1), max(int(round((y1 - y0) * s)), 1))
 
 
 def _outline_mask(outline: np.ndarray, width: int, height: int, erode_px: float) -> np.ndarray:
@@ -618,7 +696,7 @@ def _clear_old_frames(out_dir: Path) -> None:
 
 def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, stride: int = 2,
                    image_format: str = "jpg", jpeg_quality: int = 95, mask_erode_px: int = 3,
-                   *, mask_path: str | os.PathLike | None = None,
+                   max_size: int = 640, *, mask_path: str | os.PathLike | None = None,
                    given_mask: str | os.PathLike | None = None, threads: int = 1) -> pa.Table:
     """Sample every ``stride``-th frame of a video, find its field of view and score each frame.
 
@@ -636,8 +714,14 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
     jpeg_quality : int
         0-100, for jpg.
     mask_erode_px : int
-        The mask is the field of view shrunk by this many pixels, so that the blurred rim
-        yields no image features.
+        The mask is the field of view shrunk by this many (working) pixels, so that the
+        blurred rim yields no image features.
+    max_size : int
+        Working resolution: a video whose longest side is larger is cropped to its field of
+        view's bounding box and resized so that the box's longest side is ``max_size`` px
+        (:func:`working_crop`); 0 keeps the video's own size. Frames, mask, sharpness and every
+        later stage work at that size; :func:`calyxcheck.camera.working_camera` carries the
+        calibration over.
     mask_path : path-like, optional
         Where to write the mask (PNG, 255 inside, 0 outside). Not written when ``None``; the
         shape is in the table's metadata either way. Keep it outside ``out_dir``.
@@ -668,13 +752,15 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
             Mean grey level (0-255) inside the same pixels.
 
         Schema metadata (UTF-8 JSON values; read them with :func:`frames_metadata`): ``fps``,
-        ``stride``, ``n_source_frames``, ``width``, ``height`` (px), ``mask_shape`` (see
-        :class:`FieldStop`), ``mask_cx``, ``mask_cy``, ``mask_r`` (the circle in px, before
-        erosion; for an outline its centroid and equal-area radius), ``mask_outline`` (outlines
-        only: ``[[x, y], ...]`` px), ``mask_source`` (``detected`` or the given mask's path),
-        ``mask_erode_px``, ``crop_x0``, ``crop_y0``, ``scale`` (the mapping from source-video
-        pixels to the written frames' pixels, ``x_work = (x_src - crop_x0) * scale``, likewise
-        for y), ``image_format``, ``video`` (the source file name).
+        ``stride``, ``n_source_frames``, ``width``, ``height`` (the written frames, px),
+        ``source_width``, ``source_height`` (the video's, px), ``mask_shape`` (see
+        :class:`FieldStop`), ``mask_cx``, ``mask_cy``, ``mask_r`` (the circle in working px,
+        before erosion; for an outline its centroid and equal-area radius), ``mask_outline``
+        (outlines only: ``[[x, y], ...]`` working px), ``mask_source`` (``detected`` or the
+        given mask's path), ``mask_erode_px``, ``crop_x0``, ``crop_y0``, ``scale`` (the mapping
+        from source-video pixels to the written frames' pixels, ``x_work = (x_src - crop_x0) *
+        scale``, likewise for y; see :class:`Crop`), ``image_format``, ``video`` (the source
+        file name).
 
     Raises
     ------
@@ -698,17 +784,28 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         raise ValueError(f"jpeg_quality must be in 0-100, got {jpeg_quality!r}")
     if mask_erode_px < 0:
         raise ValueError(f"mask_erode_px must be >= 0, got {mask_erode_px!r}")
+    if isinstance(max_size, bool) or not isinstance(max_size, (int, np.integer)) or max_size < 0 \
+            or 0 < max_size < 64:
+        raise ValueError(f"max_size must be 0 (the video's size) or an integer >= 64, got {max_size!r}")
     stride = int(stride)
 
     n_frames, fps, peak, floor = _scan(video_path, stride, threads)
-    height, width = peak.shape
+    src_height, src_width = peak.shape
     if given_mask is not None:
-        stop = read_mask(given_mask, width, height)
+        src_stop = read_mask(given_mask, src_width, src_height)
     else:
-        stop = detect_field_stop(peak, name=video_path, floor=floor)
+        src_stop = detect_field_stop(peak, name=video_path, floor=floor)
     logger.info("%s: %d frames at %.3f fps, %dx%d px; field of view (%s%s) centre (%.2f, %.2f) px, "
-                "radius %.2f px", video_path, n_frames, fps, width, height, stop.shape,
-                "" if stop.is_circle else f", {len(stop.outline)} vertices", stop.cx, stop.cy, stop.r)
+                "radius %.2f px", video_path, n_frames, fps, src_width, src_height, src_stop.shape,
+                "" if src_stop.is_circle else f", {len(src_stop.outline)} vertices", src_stop.cx,
+                src_stop.cy, src_stop.r)
+    crop = working_crop(src_stop, src_width, src_height, int(max_size))
+    width, height = crop.width, crop.height
+    stop = src_stop.transformed(crop.x0, crop.y0, crop.scale)
+    if not crop.identity:
+        logger.info("%s: working frames %dx%d px: the field's box from (%d, %d) px scaled by %.4f "
+                    "(frames.max_size %d)", video_path.name, width, height, crop.x0, crop.y0,
+                    crop.scale, max_size)
     mask = stop.mask(width, height, mask_erode_px)
     # One pixel more for the statistics: the 3x3 Laplacian must not reach the rim.
     inner = stop.mask(width, height, mask_erode_px + 1) > 0
@@ -729,6 +826,7 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         i = 0
         for i, frame in _strided_frames(cap, video_path, stride, start=1):
             if frame is not None:
+                frame = crop.apply(frame)
                 index = i - 1
                 name = f"{index:06d}.{image_format}"
                 if not cv2.imwrite(str(out_dir / name), frame, params):
@@ -749,9 +847,11 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
                          "the first; the file is not read consistently")
 
     meta = {"fps": fps, "stride": stride, "n_source_frames": n_frames, "width": width,
-            "height": height, **stop.metadata(),
+            "height": height, "source_width": src_width, "source_height": src_height,
+            **stop.metadata(),
             "mask_source": "detected" if given_mask is None else str(given_mask),
-            "mask_erode_px": int(mask_erode_px), "crop_x0": 0.0, "crop_y0": 0.0, "scale": 1.0,
+            "mask_erode_px": int(mask_erode_px), "crop_x0": float(crop.x0),
+            "crop_y0": float(crop.y0), "scale": float(crop.scale),
             "image_format": image_format, "video": video_path.name}
     schema = pa.schema([("frame", pa.int64()), ("t_s", pa.float64()), ("file", pa.string()),
                         ("sharpness", pa.float64()), ("brightness", pa.float64())],
@@ -828,6 +928,8 @@ def _parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--image-format", choices=("jpg", "png"), default=default_conf["image_format"])
     p.add_argument("--jpeg-quality", type=int, default=default_conf["jpeg_quality"])
     p.add_argument("--mask-erode-px", type=int, default=default_conf["mask_erode_px"])
+    p.add_argument("--max-size", type=int, default=default_conf["max_size"],
+                   help="working resolution, longest side in px (0: the video's own size)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--mask", type=Path, default=None,
                    help="field-of-view mask (PNG at the video's size, white inside) instead of "
@@ -840,7 +942,8 @@ def cli(argv=None) -> int:
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     conf = {"stride": args.stride, "image_format": args.image_format,
-            "jpeg_quality": args.jpeg_quality, "mask_erode_px": args.mask_erode_px}
+            "jpeg_quality": args.jpeg_quality, "mask_erode_px": args.mask_erode_px,
+            "max_size": args.max_size}
     try:
         main(args.video, args.out / "images", args.out / "frames.parquet", args.out / "mask.png",
              conf, threads=args.threads, given_mask=args.mask)

@@ -62,7 +62,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from scipy.spatial.transform import Rotation, Slerp
 
-from .camera import Camera, camera_center, pose_to_qt, qt_to_pose
+from .camera import Camera, camera_center, pose_to_qt, qt_to_pose, working_camera
 from .features import (
     Features,
     decode_descriptors,
@@ -73,6 +73,7 @@ from .features import (
     verify_pair,
 )
 from .features import make_conf as feature_conf
+from .frames import frames_metadata
 from .io import atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
 from .threads import ordered_map, own_threads_only
@@ -1104,8 +1105,8 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
     frames_dir : the video's frames-stage folder (``frames.parquet``, ``mask.png``, images).
     reference_dir : the phantom's ``reference/{phantom}/`` (``sfm_ct/``, ``database.db``,
         ``keyframes.parquet``, ``reconstruction.json``).
-    intrinsics : the scope's intrinsics JSON (:meth:`Camera.load`); rescaled to the frames'
-        size when it differs.
+    intrinsics : the scope's intrinsics JSON (:meth:`Camera.load`), carried over to the
+        working frames by :func:`calyxcheck.camera.working_camera`.
     out : the poses parquet to write (atomically).
     conf : overrides of :data:`DEFAULT_CONF`.
     mesh : the CT mesh PLY, or an ``inside`` callable, for the outside-mesh filter; None: none.
@@ -1126,10 +1127,15 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
         mask = feature_mask(mask_path)  # the same erosion as the reference's features
     except ReconstructionError as e:
         raise LocalizationError(str(e)) from e
-    camera = Camera.load(intrinsics)
     h, w = mask.shape
+    meta = {"width": w, "height": h, **frames_metadata(table)}  # hand-made tables: the mask's size
+    try:
+        camera = working_camera(Camera.load(intrinsics), meta, str(intrinsics))
+    except ValueError as e:
+        raise LocalizationError(str(e)) from e
     if (camera.width, camera.height) != (w, h):
-        camera = camera.scaled(w, h)
+        raise LocalizationError(f"{mask_path}: mask size {w}x{h} is not the size of the frames "
+                                f"in {frames_dir / 'frames.parquet'} ({camera.width}x{camera.height})")
     inside = mesh_inside(mesh)
     index = ReferenceIndex.from_dir(reference_dir, conf)
     t_index = time.perf_counter() - t0

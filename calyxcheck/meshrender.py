@@ -247,7 +247,7 @@ def qa_main(poses_parquet: str | os.PathLike, frames_parquet: str | os.PathLike,
     _require_columns(frames, ["frame", "file"], frames_parquet)
     files = dict(zip(frames["frame"].to_pylist(), frames["file"].to_pylist()))
     index = MeshIndex(ply_path, vertex_labels_path, calyces_path)
-    camera, mask = load_camera_and_mask(intrinsics_json, mask_png)
+    camera, mask = load_camera_and_mask(intrinsics_json, mask_png, frames_parquet)
     frame, t_s, R, t, interp = localized_poses(poses)
     missing = [int(f) for f in frame if int(f) not in files]
     if missing:

@@ -47,7 +47,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .camera import Camera
+from .camera import Camera, working_camera
 from .features import (
     Features,
     NNRatioMatcher,
@@ -1033,6 +1033,39 @@ def _incremental_options(pycolmap, conf: dict):
     return opts
 
 
+def reference_camera(sets: list[FrameSet], intrinsics: str | Path) -> Camera:
+    """The one camera of the reference videos' working frames
+    (:func:`calyxcheck.camera.working_camera` of each video's frame table).
+
+    Raises
+    ------
+    ReconstructionError
+        The videos' frames were cropped or scaled differently (the model has one camera).
+    """
+    from .frames import frames_metadata
+
+    base = Camera.load(intrinsics)
+    cams = []
+    for fs in sets:
+        mask = cv2.imread(str(fs.mask), cv2.IMREAD_GRAYSCALE)
+        size = {} if mask is None else {"width": mask.shape[1], "height": mask.shape[0]}
+        try:
+            cams.append(working_camera(base, {**size, **frames_metadata(fs.table)}, str(intrinsics)))
+        except (ValueError, KeyError) as e:
+            raise ReconstructionError(f"{fs.table}: {e}") from e
+    for fs, cam in zip(sets[1:], cams[1:]):
+        a, b = cams[0], cam
+        if (a.width, a.height) != (b.width, b.height) or max(
+                abs(a.fx - b.fx), abs(a.fy - b.fy), abs(a.cx - b.cx), abs(a.cy - b.cy)) > 1e-6:
+            raise ReconstructionError(
+                f"reference videos {sets[0].video_id} and {fs.video_id} were cropped or scaled "
+                f"differently by the frames stage ({a.width}x{a.height} px, principal point "
+                f"({a.cx:.2f}, {a.cy:.2f}) against {b.width}x{b.height}, ({b.cx:.2f}, {b.cy:.2f})); "
+                "the reference model has one camera: give their scope one field-of-view mask "
+                "(calibration.scopes.<scope>.mask) so that its videos are cropped alike")
+    return cams[0]
+
+
 def main(videos: list[str], tables: list[str], masks: list[str], image_dirs: list[str],
          intrinsics: str, frames_root: str, out_dir: str, conf: dict, threads: int = 1,
          em_tracks: dict[str, str] | None = None) -> dict:
@@ -1040,6 +1073,6 @@ def main(videos: list[str], tables: list[str], masks: list[str], image_dirs: lis
     of the EM-tracked ones, video id -> TSV) -> the model."""
     cv2.setNumThreads(threads)
     sets = [FrameSet(v, Path(d), Path(t), Path(m)) for v, t, m, d in zip(videos, tables, masks, image_dirs)]
-    return reconstruct(sets, Camera.load(intrinsics), Path(frames_root), Path(out_dir),
+    return reconstruct(sets, reference_camera(sets, intrinsics), Path(frames_root), Path(out_dir),
                        dict(conf, num_threads=threads),
                        em_tracks={v: Path(p) for v, p in (em_tracks or {}).items()})

@@ -657,13 +657,20 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
 
 
 def load_camera_and_mask(intrinsics_json: str | os.PathLike,
-                         mask_png: str | os.PathLike | None) -> tuple[Camera, np.ndarray]:
+                         mask_png: str | os.PathLike | None,
+                         frames_table: str | os.PathLike | None = None) -> tuple[Camera, np.ndarray]:
     """The camera at the mask's resolution and the mask (True inside).
 
-    A calibration at another resolution of the same aspect ratio is rescaled
-    (:meth:`Camera.scaled`); without a mask, the camera's own field stop is used.
+    With the video's ``frames_table`` (``frames/{video}/frames.parquet``), the camera is the
+    calibration carried over to the working frames (:func:`calyxcheck.camera.working_camera`:
+    rescaled to the video, then the frames stage's crop and scale). Without it, a calibration at
+    another resolution of the same aspect ratio is rescaled to the mask (:meth:`Camera.scaled`).
+    Without a mask, the camera's own field stop is used.
     """
     import cv2
+
+    from .camera import working_camera
+    from .frames import frames_metadata
 
     intrinsics_json = Path(intrinsics_json)
     if not intrinsics_json.is_file():
@@ -673,6 +680,8 @@ def load_camera_and_mask(intrinsics_json: str | os.PathLike,
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"{intrinsics_json}: not a camera / intrinsics JSON: {e!r}") from e
     if mask_png is None:
+        if frames_table is not None:
+            camera = working_camera(camera, frames_metadata(frames_table), str(intrinsics_json))
         return camera, camera.field_mask()
     mask_png = Path(mask_png)
     img = cv2.imread(str(mask_png), cv2.IMREAD_GRAYSCALE)
@@ -682,6 +691,13 @@ def load_camera_and_mask(intrinsics_json: str | os.PathLike,
     if not mask.any():
         raise ValueError(f"{mask_png}: the mask is empty (no pixel > 127)")
     h, w = mask.shape
+    if frames_table is not None:
+        # a table without size metadata (written by hand) holds frames of the mask's size
+        meta = {"width": w, "height": h, **frames_metadata(frames_table)}
+        camera = working_camera(camera, meta, str(intrinsics_json))
+        if (w, h) != (camera.width, camera.height):
+            raise ValueError(f"{mask_png}: mask size {w}x{h} is not the size of the frames in "
+                             f"{frames_table} ({camera.width}x{camera.height})")
     if (w, h) != (camera.width, camera.height):
         if abs(w / h - camera.width / camera.height) > 1e-3:
             raise ValueError(f"{mask_png}: mask size {w}x{h} has another aspect ratio than the "
@@ -695,7 +711,8 @@ def load_camera_and_mask(intrinsics_json: str | os.PathLike,
 def main(poses_parquet: str | os.PathLike, ply_path: str | os.PathLike,
          vertex_labels_path: str | os.PathLike, calyces_path: str | os.PathLike,
          intrinsics_json: str | os.PathLike, mask_png: str | os.PathLike | None,
-         out_parquet: str | os.PathLike, conf: dict | None = None) -> pa.Table:
+         out_parquet: str | os.PathLike, conf: dict | None = None,
+         frames_table: str | os.PathLike | None = None) -> pa.Table:
     """Run the stage for one video: read poses, mesh, camera and mask; write the table.
 
     Parameters
@@ -712,6 +729,9 @@ def main(poses_parquet: str | os.PathLike, ply_path: str | os.PathLike,
         ``visibility/{video}.parquet``, written atomically.
     conf : dict, optional
         Overrides of :data:`DEFAULT_CONF` (the workflow passes config ``visibility``).
+    frames_table : path-like, optional
+        ``frames/{video}/frames.parquet``: the working frames' crop and scale, which the camera
+        follows (see :func:`load_camera_and_mask`).
 
     Returns
     -------
@@ -721,7 +741,7 @@ def main(poses_parquet: str | os.PathLike, ply_path: str | os.PathLike,
     conf = merge_conf(DEFAULT_CONF, conf, "visibility")
     poses = read_poses(poses_parquet)
     index = MeshIndex(ply_path, vertex_labels_path, calyces_path)
-    camera, mask = load_camera_and_mask(intrinsics_json, mask_png)
+    camera, mask = load_camera_and_mask(intrinsics_json, mask_png, frames_table)
     table = visibility_table(index, camera, mask, poses, conf)
     meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
     meta["poses"] = json.dumps(Path(poses_parquet).name)

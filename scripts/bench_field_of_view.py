@@ -4,7 +4,7 @@ Tower-style: one video of a generated cohort is written as an endoscopy tower re
 (:func:`calyxcheck.synth.tower.towerize`: 1920x1080, the picture in a circle, a circle cut by
 the frame edge, an octagon and a rounded square, with a static text line and a running
 timestamp outside the field), and the detected mask (``mask_erode_px: 0``) is compared with the
-true field: the shape found, intersection over union, and whether any overlay pixel is inside.
+true field at the source size (``max_size: 0``): the shape found, intersection over union, and whether any overlay pixel is inside.
 
 Real: the 35 sinus-endoscopy frames of ``../shared/data/sinus/`` (1920x1080, see its README)
 are written as a 10 fps video and the detected mask compared with the published
@@ -50,7 +50,7 @@ def _best_shift_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, int, int]:
 def detect(video: Path, out: Path, stride: int) -> tuple[dict, np.ndarray, float]:
     t0 = time.perf_counter()
     table = extract_frames(video, out / "images", stride=stride, mask_path=out / "mask.png",
-                           mask_erode_px=0)
+                           mask_erode_px=0, max_size=0)
     seconds = time.perf_counter() - t0
     mask = cv2.imread(str(out / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
     return frames_metadata(table), mask, seconds

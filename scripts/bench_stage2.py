@@ -26,8 +26,9 @@ import cv2  # before pycolmap (see environment-notes.md)
 import numpy as np
 import pyarrow.parquet as pq
 
-from calyxcheck.camera import Camera
+from calyxcheck.camera import Camera, working_camera
 from calyxcheck.evaluation import blurred_frames, evaluate_classification, ground_truth_errors
+from calyxcheck.frames import frames_metadata
 from calyxcheck.localization import (
     ReferenceIndex,
     finish_track,
@@ -78,9 +79,8 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     index, mesh, inside, calyces = cache[ref]
     frames, raw_mask = _frames(results / "frames" / video, width, conf["min_sharpness_rel"], max_frames)
     h, w = raw_mask.shape
-    camera = Camera.load(intrinsics)
-    if (camera.width, camera.height) != (w, h):
-        camera = camera.scaled(w, h)
+    meta = {"width": w, "height": h, **frames_metadata(results / "frames" / video / "frames.parquet")}
+    camera = working_camera(Camera.load(intrinsics), meta, str(intrinsics))
     erode = np.ones((9, 9), np.uint8)  # reconstruction.feature_mask's 4 px erosion
     feat_mask = cv2.erode((raw_mask > 127).astype(np.uint8) * 255, erode)
 

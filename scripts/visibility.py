@@ -15,4 +15,5 @@ run_logged(
     snakemake.input.mask,  # noqa: F821
     snakemake.output.visibility,  # noqa: F821
     conf=snakemake.params.conf,  # noqa: F821
+    frames_table=snakemake.input.table,  # noqa: F821
 )

@@ -430,3 +430,93 @@ def test_error_all_black(tmp_path):
 
 def test_video_error_is_value_error():
     assert issubclass(VideoError, ValueError)
+
+
+# --------------------------------------------------------------------------- working resolution
+def _blob_image(width, height, points, sigma):
+    """(height, width) uint8 with a Gaussian blob (sigma px) at each (x, y) px (OpenCV centres)."""
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    img = np.zeros((height, width))
+    for px, py in points:
+        img += np.exp(-((x - px) ** 2 + (y - py) ** 2) / (2 * sigma * sigma))
+    return np.clip(img * 250, 0, 255).astype(np.uint8)
+
+
+def _centroid(img, x, y, half):
+    x0, y0 = int(round(x)) - half, int(round(y)) - half
+    patch = img[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1].astype(np.float64)
+    yy, xx = np.mgrid[y0:y0 + 2 * half + 1, x0:x0 + 2 * half + 1]
+    return (patch * xx).sum() / patch.sum(), (patch * yy).sum() / patch.sum()
+
+
+def test_working_crop_maps_points_as_the_working_camera_does():
+    """A point projected by the calibrated camera at 1920x1080 lands, after the frames stage's
+    crop and resize, where working_camera projects it: within 0.05 working px (Gaussian blobs'
+    centroids), so no stage sees a shifted or rescaled image."""
+    from calyxcheck.camera import Camera, working_camera
+    from calyxcheck.frames import working_crop
+
+    cam = Camera(1920, 1080, 700.0, 700.0, 840.3, 541.7, (-0.2, 0.05, 0.0, 0.0, 0.0))
+    stop = FieldStop(840.3, 541.7, 500.0)
+    crop = working_crop(stop, 1920, 1080, 400)
+    assert crop.width <= 400 and crop.height <= 400 and 0.3 < crop.scale < 0.5
+    assert crop.x0 % 8 == 0 and crop.x0 <= 840.3 - 500 and crop.x0 + crop.width / crop.scale >= 840.3 + 500
+    pts = np.array([[0.0, 0.0, 10.0], [3.0, -2.0, 10.0], [-4.0, 3.5, 12.0], [5.5, 4.0, 11.0]])
+    uv_src = cam.project(pts)
+    img = crop.apply(_blob_image(1920, 1080, uv_src, sigma=8.0))
+    assert img.shape == (crop.height, crop.width) and img.dtype == np.uint8
+    work = working_camera(cam, {"width": crop.width, "height": crop.height, "source_width": 1920,
+                                "source_height": 1080, "crop_x0": crop.x0, "crop_y0": crop.y0,
+                                "scale": crop.scale})
+    for (u, v) in work.project(pts):
+        cu, cv_ = _centroid(img, u, v, 8)
+        assert abs(cu - u) < 0.05 and abs(cv_ - v) < 0.05, (u, v, cu, cv_)
+    # the field stop follows the same map
+    moved = stop.transformed(crop.x0, crop.y0, crop.scale)
+    assert moved.cx == pytest.approx(work.cx) and moved.cy == pytest.approx(work.cy)
+    assert moved.r == pytest.approx(500.0 * crop.scale)
+
+
+def test_small_videos_are_not_cropped():
+    from calyxcheck.frames import working_crop
+
+    crop = working_crop(FieldStop(150.0, 150.0, 140.0), 320, 320, 640)
+    assert crop.identity and (crop.width, crop.height) == (320, 320)
+    assert working_crop(FieldStop(900.0, 540.0, 500.0), 1920, 1080, 0).identity
+
+
+def test_calibration_of_another_size_follows_or_is_refused():
+    """Calibration images at 960x540 serve 1920x1080 videos (same aspect ratio: rescaled); at
+    640x480 they are refused with an error naming both sizes."""
+    from calyxcheck.camera import Camera, working_camera
+
+    half = Camera(960, 540, 350.0, 350.0, 479.5, 269.5)
+    meta = {"width": 1920, "height": 1080, "video": "v.mp4"}
+    full = working_camera(half, meta)
+    assert (full.width, full.fx, full.cx) == (1920, 700.0, 959.5)
+    with pytest.raises(ValueError, match=r"640x480 px but v.mp4 is 1920x1080 px, another aspect"):
+        working_camera(Camera(640, 480, 300.0, 300.0, 319.5, 239.5), meta, "640x480")
+
+
+def test_towerized_video_is_cropped_to_its_field_at_the_working_size(tmp_path):
+    """A 480x270 tower recording with max_size 128: frames, mask and metadata at the working
+    size; the working mask is the true field mapped by the recorded crop and scale."""
+    from calyxcheck.synth.tower import towerize
+
+    src = write_disc_video(tmp_path / "src.mp4", n_frames=6, width=96, height=96, cx=47.5,
+                           cy=47.5, r=46.0)
+    truth = towerize(src, tmp_path / "tower.mp4", shape="octagon", size=(480, 270), max_frames=6)
+    table = extract_frames(tmp_path / "tower.mp4", tmp_path / "images", stride=1, max_size=128,
+                           mask_path=tmp_path / "mask.png", mask_erode_px=0)
+    meta = frames_metadata(table)
+    assert (meta["source_width"], meta["source_height"]) == (480, 270)
+    assert max(meta["width"], meta["height"]) == 128 and meta["scale"] < 1
+    img = cv2.imread(str(tmp_path / "images" / table["file"][0].as_py()))
+    assert img.shape[:2] == (meta["height"], meta["width"])
+    mask = cv2.imread(str(tmp_path / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0
+    s, x0, y0 = meta["scale"], meta["crop_x0"], meta["crop_y0"]
+    true = cv2.warpAffine((truth["coverage"] >= 0.5).astype(np.uint8) * 255,
+                          np.array([[s, 0, (0.5 - x0) * s - 0.5], [0, s, (0.5 - y0) * s - 0.5]]),
+                          (meta["width"], meta["height"])) > 127
+    assert _iou(mask, true) > 0.95
+    assert meta["mask_cx"] == pytest.approx((truth["cx"] + 0.5 - x0) * s - 0.5, abs=1.0)

@@ -392,7 +392,7 @@ def test_the_schema_walk_finds_the_blocks():
 def test_minimal_config_gets_the_defaults():
     config = _base_config()
     assert _valid(config)
-    assert config["frames"] == {"stride": 3, "image_format": "jpg", "jpeg_quality": 95, "mask_erode_px": 3}
+    assert config["frames"] == {"stride": 3, "image_format": "jpg", "jpeg_quality": 95, "mask_erode_px": 3, "max_size": 640}
     assert config["localize"]["max_speed_mm_s"] == 135.0 and config["visitation"]["vs_thd"] == 0.45
 
 

@@ -551,3 +551,35 @@ def test_models_aligned_to_the_priors_are_merged(tiny_ref_em, tmp_path):
         assert np.allclose(a.images[iid].projection_center(), whole.images[iid].projection_center(), atol=1e-6)
     assert a.num_points3D() >= n_points_b, (a.num_points3D(), n_points_b)
     assert a.compute_mean_reprojection_error() < 1.0
+
+
+def _frames_folder(path, meta, size):
+    """A frames-stage folder holding only what reference_camera reads: the table's metadata
+    and the mask."""
+    path.mkdir(parents=True)
+    table = pa.table({"frame": pa.array([0], pa.int64())}).replace_schema_metadata(
+        {k: json.dumps(v) for k, v in meta.items()})
+    pq.write_table(table, path / "frames.parquet")
+    cv2.imwrite(str(path / "mask.png"), np.full((size[1], size[0]), 255, np.uint8))
+    return FrameSet(path.name, path / "images", path / "frames.parquet", path / "mask.png")
+
+
+def test_reference_videos_share_one_working_camera_or_are_refused(tmp_path):
+    """Reference videos cropped alike by the frames stage give the model its one camera (the
+    calibration carried over to the working frames); cropped differently, a clear error that
+    says how to make them alike."""
+    from calyxcheck.reconstruction import reference_camera
+
+    cam = Camera(1920, 1080, 700.0, 700.0, 959.5, 539.5)
+    cam.save(tmp_path / "intrinsics.json")
+    meta = {"width": 400, "height": 400, "source_width": 1920, "source_height": 1080,
+            "crop_x0": 456.0, "crop_y0": 40.0, "scale": 0.4}
+    a = _frames_folder(tmp_path / "ref1", meta, (400, 400))
+    b = _frames_folder(tmp_path / "ref2", meta, (400, 400))
+    work = reference_camera([a, b], tmp_path / "intrinsics.json")
+    assert (work.width, work.height) == (400, 400)
+    assert work.fx == pytest.approx(280.0) and work.cx == pytest.approx((960 - 456) * 0.4 - 0.5)
+    c = _frames_folder(tmp_path / "ref3", {**meta, "crop_x0": 464.0}, (400, 400))
+    with pytest.raises(ReconstructionError, match=r"ref1 and ref3 were cropped or scaled "
+                                                  r"differently.*calibration.scopes.<scope>.mask"):
+        reference_camera([a, c], tmp_path / "intrinsics.json")

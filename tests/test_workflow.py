@@ -259,7 +259,7 @@ def test_config_schema_defaults():
     config = {"samples": "s.tsv", "phantoms": "p.tsv", "results": "r",
               "calibration": {"scopes": {"scope-A": "cal/A"}}}
     validate(config, str(SCHEMAS / "config.schema.yaml"))
-    assert config["frames"] == {"stride": 2, "image_format": "jpg", "jpeg_quality": 95, "mask_erode_px": 3}
+    assert config["frames"] == {"stride": 2, "image_format": "jpg", "jpeg_quality": 95, "mask_erode_px": 3, "max_size": 640}
     assert config["calibration"]["board"]["dictionary"] == "DICT_4X4_50"
     assert config["calibration"]["min_views"] == 8 and config["annotations"] is None
     # The shipped default config is valid as it stands.

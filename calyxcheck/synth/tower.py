@@ -159,3 +159,12 @@ def write_mask(coverage: np.ndarray, path: str | os.PathLike) -> Path:
     path = Path(path)
     cv2.imwrite(str(path), np.where(coverage >= 0.5, 255, 0).astype(np.uint8))
     return path
+
+
+def tower_camera(camera, truth: dict, size: tuple[int, int] = (1920, 1080)):
+    """The calibration of a :func:`towerize` recording: ``camera`` (a
+    :class:`calyxcheck.camera.Camera` of the source video) carried through the recording's
+    scale and placement (``truth``), at ``size`` px. It is what calibrating ChArUco images
+    recorded the same way would give."""
+    s = float(truth["scale"])
+    return camera.cropped(-truth["x0"] / s, -truth["y0"] / s, s, size[0], size[1])

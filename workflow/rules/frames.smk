@@ -22,6 +22,7 @@ rule frames:
         image_format=config["frames"]["image_format"],
         jpeg_quality=config["frames"]["jpeg_quality"],
         mask_erode_px=config["frames"]["mask_erode_px"],
+        max_size=config["frames"]["max_size"],
     threads: 1
     resources:
         mem_mb=1000,

@@ -44,6 +44,7 @@ rule visibility:
         calyces=reference_file("calyces.parquet"),
         intrinsics=video_intrinsics,
         mask=f"{RESULTS}/frames/{{video}}/mask.png",
+        table=lambda wc: frames_table(wc.video),  # the frames' crop and scale
     output:
         visibility=f"{RESULTS}/visibility/{{video}}.parquet",
     log:

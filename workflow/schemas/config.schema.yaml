@@ -218,11 +218,21 @@ properties:
         default: 95
       mask_erode_px:
         description: >-
-          Pixels by which the detected field-stop circle is shrunk for the mask, so that the
+          Working pixels by which the field of view is shrunk for the mask, so that the
           blurred rim of the field stop yields no features.
         type: integer
         minimum: 0
         default: 3
+      max_size:
+        description: >-
+          Working resolution, the longest side in px. A video larger than this (a 1920x1080
+          tower recording) is cropped to its field of view's bounding box and resized so that
+          the box's longest side is max_size; every later stage works at that size and the
+          calibration follows exactly (calyxcheck.camera.working_camera). 0 keeps the video's
+          own size. Videos at most max_size px are kept as they are.
+        type: integer
+        minimum: 0
+        default: 640
 
   mesh:
     description: >-
