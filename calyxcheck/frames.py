@@ -687,6 +687,24 @@ def _quality(grey: np.ndarray, inner: np.ndarray) -> tuple[float, float]:
     return float(lap[inner_half].var(dtype=np.float64)), float(grey[inner].mean(dtype=np.float64))
 
 
+def _frame_times(frames: np.ndarray, stamps_ms: np.ndarray, fps: float,
+                 video_path: Path) -> tuple[np.ndarray, str]:
+    """(n,) seconds of the kept frames and where they came from.
+
+    The container's timestamps (OpenCV's ``CAP_PROP_POS_MSEC`` of each decoded frame, relative
+    to the first kept frame) when they are finite and strictly increasing: a variable-frame-rate
+    recording (tower capture, phone) then keeps its true timing, which ``frame / fps`` (with
+    ``fps`` the container's average rate) would stretch or squeeze. Otherwise ``frame / fps``,
+    with a warning.
+    """
+    if len(stamps_ms) and np.all(np.isfinite(stamps_ms)) and (
+            len(stamps_ms) == 1 or np.all(np.diff(stamps_ms) > 0)):
+        return (stamps_ms - stamps_ms[0]) / 1000.0, "timestamps"
+    logger.warning("%s: the frames' timestamps are missing or not increasing; frame times are "
+                   "frame / fps (%.3f fps)", video_path, fps)
+    return frames / fps, "frame_rate"
+
+
 def _clear_old_frames(out_dir: Path) -> None:
     # A rerun with another stride must not leave frames the new table does not list.
     for p in out_dir.iterdir():
@@ -739,7 +757,9 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         ``frame`` (int64)
             Index in the source video (0-based, in decoding order).
         ``t_s`` (float64)
-            Time in seconds, ``frame / fps``.
+            Time in seconds from the first kept frame: the container's timestamp of each frame
+            (so variable-frame-rate recordings keep their timing), or ``frame / fps`` where the
+            timestamps are missing or not increasing (metadata ``time_source``).
         ``file`` (string)
             Image file name, relative to ``out_dir``.
         ``sharpness`` (float64)
@@ -819,7 +839,7 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
     _clear_old_frames(out_dir)
     params = ([cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if image_format == "jpg"
               else [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    frames, times, files, sharpness, brightness = [], [], [], [], []
+    frames, stamps_ms, files, sharpness, brightness = [], [], [], [], []
     report_every = max(n_frames // 10, 1)
     cap = _open(video_path, threads)
     try:
@@ -833,7 +853,7 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
                     raise OSError(f"{out_dir / name}: OpenCV could not write the frame image")
                 s, b = _quality(_grey(frame), inner)
                 frames.append(index)
-                times.append(index / fps)
+                stamps_ms.append(cap.get(cv2.CAP_PROP_POS_MSEC))  # the frame's own timestamp
                 files.append(name)
                 sharpness.append(s)
                 brightness.append(b)
@@ -846,13 +866,15 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         raise VideoError(f"{video_path}: decoded {i} frames on the second read but {n_frames} on "
                          "the first; the file is not read consistently")
 
+    times, time_source = _frame_times(np.asarray(frames), np.asarray(stamps_ms, float), fps,
+                                      video_path)
     meta = {"fps": fps, "stride": stride, "n_source_frames": n_frames, "width": width,
             "height": height, "source_width": src_width, "source_height": src_height,
             **stop.metadata(),
             "mask_source": "detected" if given_mask is None else str(given_mask),
             "mask_erode_px": int(mask_erode_px), "crop_x0": float(crop.x0),
             "crop_y0": float(crop.y0), "scale": float(crop.scale),
-            "image_format": image_format, "video": video_path.name}
+            "time_source": time_source, "image_format": image_format, "video": video_path.name}
     schema = pa.schema([("frame", pa.int64()), ("t_s", pa.float64()), ("file", pa.string()),
                         ("sharpness", pa.float64()), ("brightness", pa.float64())],
                        metadata={k: json.dumps(v) for k, v in meta.items()})

@@ -520,3 +520,70 @@ def test_towerized_video_is_cropped_to_its_field_at_the_working_size(tmp_path):
                           (meta["width"], meta["height"])) > 127
     assert _iou(mask, true) > 0.95
     assert meta["mask_cx"] == pytest.approx((truth["cx"] + 0.5 - x0) * s - 0.5, abs=1.0)
+
+
+# --------------------------------------------------------------------------- real-video facts
+def _disc_frames(n, width=112, height=104, cx=55.3, cy=50.7, r=44.2, seed=0):
+    """The frames write_disc_video writes (grey uint8), as a list."""
+    rng = np.random.default_rng(seed)
+    tex = rng.integers(60, 256, size=(height // 4 + n, width // 4 + n)).astype(np.uint8)
+    tex = cv2.resize(tex, None, fx=4, fy=4, interpolation=cv2.INTER_NEAREST).astype(np.float64)
+    cov = disc_coverage(width, height, cx, cy, r)
+    return [np.clip(tex[i:i + height, 2 * i:2 * i + width] * cov, 0, 255).astype(np.uint8)
+            for i in range(n)]
+
+
+def _write_h264(path, frames, times_ms):
+    """An H.264 (libx264, yuv420p) mp4 whose frame i is shown at ``times_ms[i]`` (PyAV)."""
+    import fractions
+
+    av = pytest.importorskip("av", reason="PyAV writes the H.264 test videos (pip install av)")
+    tb = fractions.Fraction(1, 1000)
+    with av.open(str(path), "w") as out:
+        st = out.add_stream("libx264", rate=30)
+        st.height, st.width = frames[0].shape[:2]
+        st.pix_fmt, st.time_base, st.codec_context.time_base = "yuv420p", tb, tb
+        st.options = {"crf": "18"}
+        for img, t in zip(frames, times_ms):
+            fr = av.VideoFrame.from_ndarray(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), format="bgr24")
+            fr.pts, fr.time_base = int(t), tb
+            out.mux(st.encode(fr))
+        out.mux(st.encode())
+    return path
+
+
+def test_variable_frame_rate_h264_keeps_its_timestamps(tmp_path):
+    """A variable-frame-rate H.264 recording (30 fps, then 10 fps, as a capture that drops
+    frames under load): t_s are the container's timestamps within 1 ms, not frame / fps with
+    the average rate (off by more than 0.2 s here); the field of view is found as in an mp4v
+    recording."""
+    n = 30
+    times = np.cumsum([0] + [33 if i < 15 else 100 for i in range(1, n)])
+    path = _write_h264(tmp_path / "vfr.mp4", _disc_frames(n), times)
+    table = extract_frames(path, tmp_path / "images", stride=2)
+    meta = frames_metadata(table)
+    assert meta["time_source"] == "timestamps" and table.num_rows == 15
+    assert np.allclose(table["t_s"].to_numpy(), times[::2] / 1000.0, atol=1e-3)
+    assert np.abs(table["frame"].to_numpy() / meta["fps"] - times[::2] / 1000.0).max() > 0.2
+    assert abs(meta["mask_cx"] - 55.3) < 1.0 and abs(meta["mask_r"] - 44.2) < 1.0
+
+
+def test_duplicated_frames_and_black_lead_in_and_tail(tmp_path):
+    """A tower capture at twice the scope's rate repeats every frame, and a recording starts
+    and ends on black: the field is found as without them, t_s stays increasing, repeated
+    frames score alike, and the black ones score as blurred (sharpness < 1 % of the median)
+    so that localize skips them (min_sharpness_rel)."""
+    base = _disc_frames(16)
+    black = [np.zeros_like(base[0])] * 4
+    frames = black + [f for f in base for _ in range(2)] + black
+    path = _write_h264(tmp_path / "dup.mp4", frames, np.arange(len(frames)) * 17)
+    table = extract_frames(path, tmp_path / "images", stride=1)
+    meta = frames_metadata(table)
+    assert abs(meta["mask_cx"] - 55.3) < 1.0 and abs(meta["mask_r"] - 44.2) < 1.0
+    t = table["t_s"].to_numpy()
+    assert np.all(np.diff(t) > 0)
+    sharp = table["sharpness"].to_numpy()
+    med = np.median(sharp)
+    assert np.all(sharp[:4] < 0.01 * med) and np.all(sharp[-4:] < 0.01 * med)
+    pairs = sharp[4:-4].reshape(-1, 2)
+    assert np.allclose(pairs[:, 0], pairs[:, 1], rtol=0.15)
