@@ -304,7 +304,8 @@ def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[in
         near = (vid[:, None] == vid[None, :]) & (np.abs(idx[:, None] - idx[None, :]) <= conf["sequential_overlap"])
         for i, row in enumerate(top_k(vlad, vlad, conf["retrieval_k"], exclude=near)):
             for j in row:
-                pairs.add((min(i, int(j)), max(i, int(j))))
+                if not near[i, j]:  # top_k pads with excluded ones when fewer are left (short videos)
+                    pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
 
 

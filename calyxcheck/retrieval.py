@@ -79,7 +79,9 @@ def kmeans_pp(data: np.ndarray, k: int, seed: int) -> np.ndarray:
 def top_k(query: np.ndarray, database: np.ndarray, k: int, exclude: np.ndarray | None = None) -> np.ndarray:
     """Indices (nq, k) of the most similar database rows by cosine similarity.
 
-    query : (nq, D), database : (nd, D) L2-normalised; exclude : (nq, nd) bool, True = never return.
+    query : (nq, D), database : (nd, D) L2-normalised; exclude : (nq, nd) bool, True = ranked
+    last: where fewer than k rows are left, the row is padded with excluded indices, so a
+    caller that must never see them checks ``exclude`` itself.
     """
     sim = query @ database.T
     if exclude is not None:

@@ -166,6 +166,9 @@ def test_pairs_are_sequential_within_videos_plus_retrieval():
     both = make_pairs(videos, {"sequential_overlap": 2, "retrieval_k": 1}, vlad)
     assert set(seq) < set(both) and (0, 9) in both
     assert all(i < j for i, j in both) and len(set(both)) == len(both)
+    # a short video: more retrieval pairs asked for than keyframes left, no keyframe with itself
+    few = make_pairs(["a"] * 4, {"sequential_overlap": 2, "retrieval_k": 5}, vlad[:4])
+    assert all(i < j for i, j in few) and set(few) == {(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (0, 3)}
 
 
 def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):
