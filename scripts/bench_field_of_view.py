@@ -27,7 +27,7 @@ import cv2  # before pycolmap (see environment-notes.md)
 import numpy as np
 
 from calyxcheck.frames import extract_frames, frames_metadata
-from calyxcheck.synth.tower import SHAPES, towerize
+from calyxcheck.synth.tower import SHAPES, images_to_video, towerize
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -78,12 +78,7 @@ def sinus_row(folder: Path, out: Path) -> dict | None:
               "development data in ../shared/data, not of a clone)")
         return None
     out.mkdir(parents=True, exist_ok=True)
-    first = cv2.imread(str(files[0]))
-    writer = cv2.VideoWriter(str(out / "sinus.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10.0,
-                             (first.shape[1], first.shape[0]))
-    for f in files:
-        writer.write(cv2.imread(str(f)))
-    writer.release()
+    images_to_video(files, out / "sinus.mp4", 10.0)
     meta, mask, seconds = detect(out / "sinus.mp4", out, 1)
     published = cv2.imread(str(folder / "undistorted_mask.jpg"), cv2.IMREAD_GRAYSCALE) > 127
     shifted, dx, dy = _best_shift_iou(mask, published)

@@ -64,7 +64,7 @@ def _centres(poses) -> dict[int, np.ndarray]:
     for i, f in enumerate(cols["frame"]):
         if cols["localized"][i] and not cols["interpolated"][i]:
             qt = np.array([cols[k][i] for k in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")])
-            out[int(f)] = camera_center(*qt_to_pose(qt))
+            out[int(f)] = camera_center(*qt_to_pose(qt))[0]
     return out
 
 

@@ -168,3 +168,28 @@ def tower_camera(camera, truth: dict, size: tuple[int, int] = (1920, 1080)):
     recorded the same way would give."""
     s = float(truth["scale"])
     return camera.cropped(-truth["x0"] / s, -truth["y0"] / s, s, size[0], size[1])
+
+
+def images_to_video(files: list, out: str | os.PathLike, fps: float = 10.0,
+                    fourcc: str = "mp4v") -> Path:
+    """Write image files (one frame each, all of one size) as a video, so that a folder of
+    frames (a public data set's) goes through the ``frames`` stage as a recording would.
+    ``fourcc``: ``mp4v`` (.mp4) or ``MJPG`` (.avi, near-lossless at quality 95)."""
+    out = Path(out)
+    first = cv2.imread(str(files[0]))
+    if first is None:
+        raise ValueError(f"{files[0]}: cannot read the image")
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*fourcc), float(fps),
+                             (first.shape[1], first.shape[0]))
+    if not writer.isOpened():
+        raise ValueError(f"{out}: cannot write the video ({fourcc})")
+    writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
+    try:
+        for f in files:
+            img = cv2.imread(str(f))
+            if img is None or img.shape != first.shape:
+                raise ValueError(f"{f}: unreadable, or not the size of {files[0]}")
+            writer.write(img)
+    finally:
+        writer.release()
+    return out
