@@ -411,3 +411,27 @@ def test_qa_main_writes_side_by_side_pictures_of_sampled_localized_frames(world,
         assert img[:, 260:][world["mask"]].max(axis=1).mean() > 0   # the render is not black
     pair = qa_pair(np.zeros((128, 128), np.uint8), np.zeros((256, 256, 3), np.uint8), "x")
     assert pair.shape == (128, 128 + 4 + 128, 3)
+
+
+def test_the_camera_follows_the_frames_crop_and_scale(tmp_path):
+    """With the video's frame table, visibility's camera is the calibration carried over to
+    the working frames (a 1920x1080 calibration, frames cropped at (456, 40) and scaled by
+    0.4); a mask of another size than those frames is refused."""
+    from calyxcheck.visibility import load_camera_and_mask
+
+    Camera(1920, 1080, 700.0, 700.0, 959.5, 539.5).save(tmp_path / "intrinsics.json")
+    meta = {"width": 400, "height": 400, "source_width": 1920, "source_height": 1080,
+            "crop_x0": 456.0, "crop_y0": 40.0, "scale": 0.4}
+    pq.write_table(pa.table({"frame": [0]}).replace_schema_metadata(
+        {k: json.dumps(v) for k, v in meta.items()}), tmp_path / "frames.parquet")
+    cv2.imwrite(str(tmp_path / "mask.png"), np.full((400, 400), 255, np.uint8))
+    cam, mask = load_camera_and_mask(tmp_path / "intrinsics.json", tmp_path / "mask.png",
+                                     tmp_path / "frames.parquet")
+    assert (cam.width, cam.height) == (400, 400) and mask.shape == (400, 400)
+    assert cam.fx == pytest.approx(280.0)
+    assert cam.cx == pytest.approx((959.5 + 0.5 - 456.0) * 0.4 - 0.5)
+    assert cam.cy == pytest.approx((539.5 + 0.5 - 40.0) * 0.4 - 0.5)
+    cv2.imwrite(str(tmp_path / "mask.png"), np.full((300, 300), 255, np.uint8))
+    with pytest.raises(ValueError, match="mask size 300x300 is not the size of the frames"):
+        load_camera_and_mask(tmp_path / "intrinsics.json", tmp_path / "mask.png",
+                             tmp_path / "frames.parquet")
