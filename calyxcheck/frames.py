@@ -322,16 +322,22 @@ def _scan(video_path: Path, stride: int, threads: int):
         Per-pixel maximum and minimum over the sampled frames of the grey image, each frame
         median-filtered (3x3) first so that single noisy pixels do not light up the black
         surround.
+    comb : float
+        Median :func:`comb_ratio` over every 5th sampled frame (0 when none is lit).
     """
     cap = _open(video_path, threads)
     try:
         fps = float(cap.get(cv2.CAP_PROP_FPS))
         peak = floor = None
         n = 0
+        combs = []
         for n, frame in _strided_frames(cap, video_path, stride, start=1):
             if frame is None:
                 continue
-            grey = cv2.medianBlur(_grey(frame), 3)
+            raw = _grey(frame)
+            if ((n - 1) // stride) % 5 == 0:
+                combs.append(comb_ratio(raw))
+            grey = cv2.medianBlur(raw, 3)
             if peak is None:
                 peak, floor = grey.copy(), grey.copy()
             elif grey.shape != peak.shape:
@@ -356,7 +362,43 @@ def _scan(video_path: Path, stride: int, threads: int):
     if not math.isfinite(fps) or fps <= 0:
         raise VideoError(f"{video_path}: the video has no valid frame rate ({fps!r}); frame times "
                          "cannot be computed")
-    return n, fps, peak, floor
+    lit = [c for c in combs if np.isfinite(c)]
+    return n, fps, peak, floor, float(np.median(lit)) if lit else 0.0
+
+
+# Above this median comb ratio a video is interlaced with motion between its fields: progressive
+# video measured 0.57-0.62 (demo renderings, a 1080p tower rendering, real sinus frames), the
+# same demo videos woven from two successive frames 2.2-2.9.
+COMB_RATIO_INTERLACED = 1.0
+
+
+def comb_ratio(grey: np.ndarray, lit: float = 30.0) -> float:
+    """How much the odd lines of a frame stand out from their even neighbours, against how
+    much even lines do from theirs (mean absolute deviation from the average of the lines
+    above and below, over lit pixels (> ``lit``): one line apart across fields, two lines apart
+    within one). Progressive video: below 1 (closer lines agree better); interlaced video of a
+    moving scope: the combing makes it 2 or more. NaN when no pixel is lit."""
+    g = grey.astype(np.float32)
+    if g.shape[0] < 6:
+        return float("nan")
+    across = np.abs(g[1:-1:2] - (g[0:-2:2] + g[2::2]) / 2)
+    within = np.abs(g[2:-2:2] - (g[0:-4:2] + g[4::2]) / 2)
+    a, w = across[g[1:-1:2] > lit], within[g[2:-2:2] > lit]
+    if not len(a) or not len(w):
+        return float("nan")
+    return float(a.mean() / max(w.mean(), 1e-6))
+
+
+def deinterlace(frame: np.ndarray) -> np.ndarray:
+    """Keep the top field (even lines) and fill each odd line with the mean of its neighbours
+    (the last odd line copies the one above), so that line positions, and so the calibrated
+    camera, are unchanged. (h, w[, c]) uint8 -> same."""
+    out = frame.copy()
+    even = frame[0::2].astype(np.uint16)
+    n_odd = frame[1::2].shape[0]
+    below = np.concatenate([even[1:], even[-1:]], axis=0)[:n_odd]
+    out[1::2] = ((even[:n_odd] + below + 1) // 2).astype(frame.dtype)
+    return out
 
 
 # ----------------------------------------------------------------------- field stop detection
@@ -809,7 +851,12 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         raise ValueError(f"max_size must be 0 (the video's size) or an integer >= 64, got {max_size!r}")
     stride = int(stride)
 
-    n_frames, fps, peak, floor = _scan(video_path, stride, threads)
+    n_frames, fps, peak, floor, comb = _scan(video_path, stride, threads)
+    interlaced = comb > COMB_RATIO_INTERLACED
+    if interlaced:
+        logger.warning("%s: interlaced (odd and even lines from different instants: comb ratio "
+                       "%.2f > %.1f); every frame is deinterlaced (top field kept, the other "
+                       "interpolated)", video_path, comb, COMB_RATIO_INTERLACED)
     src_height, src_width = peak.shape
     if given_mask is not None:
         src_stop = read_mask(given_mask, src_width, src_height)
@@ -846,7 +893,7 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
         i = 0
         for i, frame in _strided_frames(cap, video_path, stride, start=1):
             if frame is not None:
-                frame = crop.apply(frame)
+                frame = crop.apply(deinterlace(frame) if interlaced else frame)
                 index = i - 1
                 name = f"{index:06d}.{image_format}"
                 if not cv2.imwrite(str(out_dir / name), frame, params):
@@ -874,7 +921,8 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
             "mask_source": "detected" if given_mask is None else str(given_mask),
             "mask_erode_px": int(mask_erode_px), "crop_x0": float(crop.x0),
             "crop_y0": float(crop.y0), "scale": float(crop.scale),
-            "time_source": time_source, "image_format": image_format, "video": video_path.name}
+            "time_source": time_source, "comb_ratio": round(comb, 3), "interlaced": interlaced,
+            "image_format": image_format, "video": video_path.name}
     schema = pa.schema([("frame", pa.int64()), ("t_s", pa.float64()), ("file", pa.string()),
                         ("sharpness", pa.float64()), ("brightness", pa.float64())],
                        metadata={k: json.dumps(v) for k, v in meta.items()})

@@ -587,3 +587,29 @@ def test_duplicated_frames_and_black_lead_in_and_tail(tmp_path):
     assert np.all(sharp[:4] < 0.01 * med) and np.all(sharp[-4:] < 0.01 * med)
     pairs = sharp[4:-4].reshape(-1, 2)
     assert np.allclose(pairs[:, 0], pairs[:, 1], rtol=0.15)
+
+
+def test_interlaced_video_is_found_and_deinterlaced(tmp_path):
+    """Frames woven from two instants (the odd lines from the texture 4 px further right and
+    2 px down, as 1080i tower output of a moving scope): found interlaced (comb ratio > 1.5;
+    the progressive video of the same frames < 1), and the written frames are deinterlaced
+    (comb ratio < 1), the field found as without weaving."""
+    from calyxcheck.frames import COMB_RATIO_INTERLACED, comb_ratio
+
+    base = _disc_frames(42)
+    woven = []
+    for i in range(0, 40, 2):
+        f = base[i].copy()
+        f[1::2] = base[i + 2][1::2]
+        woven.append(f)
+    path = _write_h264(tmp_path / "woven.mp4", woven, np.arange(20) * 40)
+    table = extract_frames(path, tmp_path / "woven", stride=1)
+    meta = frames_metadata(table)
+    assert meta["interlaced"] and meta["comb_ratio"] > 1.5 > COMB_RATIO_INTERLACED
+    written = [cv2.imread(str(tmp_path / "woven" / f), cv2.IMREAD_GRAYSCALE)
+               for f in table["file"].to_pylist()]
+    assert np.median([comb_ratio(g) for g in written]) < 1.0
+    assert abs(meta["mask_cx"] - 55.3) < 1.0 and abs(meta["mask_r"] - 44.2) < 1.0
+    progressive = frames_metadata(extract_frames(
+        _write_h264(tmp_path / "prog.mp4", base[::2], np.arange(20) * 40), tmp_path / "prog", stride=1))
+    assert not progressive["interlaced"] and progressive["comb_ratio"] < 1.0
