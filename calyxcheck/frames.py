@@ -197,9 +197,9 @@ class Crop:
     width: int
     height: int
 
-    @property
-    def identity(self) -> bool:
-        return self.x0 == 0 and self.y0 == 0 and self.scale == 1.0
+    def keeps(self, width: int, height: int) -> bool:
+        """Whether a source frame of this size is used as it is (no crop, no resize)."""
+        return (self.x0, self.y0, self.scale, self.width, self.height) == (0, 0, 1.0, width, height)
 
     def apply(self, frame: np.ndarray) -> np.ndarray:
         """A source frame (h, w[, c]) -> the working frame (height, width[, c]), same dtype.
@@ -209,7 +209,7 @@ class Crop:
         by the exact affine map, so that neither aliasing nor a rounding of the size shifts the
         geometry the calibrated camera describes.
         """
-        if self.identity:
+        if self.keeps(frame.shape[1], frame.shape[0]):
             return frame
         s = self.scale
         x1 = min(frame.shape[1], self.x0 + int(math.ceil(self.width / s)) + 2)
@@ -869,7 +869,7 @@ def extract_frames(video_path: str | os.PathLike, out_dir: str | os.PathLike, st
     crop = working_crop(src_stop, src_width, src_height, int(max_size))
     width, height = crop.width, crop.height
     stop = src_stop.transformed(crop.x0, crop.y0, crop.scale)
-    if not crop.identity:
+    if not crop.keeps(src_width, src_height):
         logger.info("%s: working frames %dx%d px: the field's box from (%d, %d) px scaled by %.4f "
                     "(frames.max_size %d)", video_path.name, width, height, crop.x0, crop.y0,
                     crop.scale, max_size)

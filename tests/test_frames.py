@@ -481,8 +481,20 @@ def test_small_videos_are_not_cropped():
     from calyxcheck.frames import working_crop
 
     crop = working_crop(FieldStop(150.0, 150.0, 140.0), 320, 320, 640)
-    assert crop.identity and (crop.width, crop.height) == (320, 320)
-    assert working_crop(FieldStop(900.0, 540.0, 500.0), 1920, 1080, 0).identity
+    assert crop.keeps(320, 320)
+    assert working_crop(FieldStop(900.0, 540.0, 500.0), 1920, 1080, 0).keeps(1920, 1080)
+
+
+def test_a_field_in_the_corner_is_cropped_without_scaling():
+    """A small field at the frame's top-left corner: the crop starts at (0, 0) with scale 1
+    but is smaller than the frame, and the frame is cut to it."""
+    from calyxcheck.frames import working_crop
+
+    crop = working_crop(FieldStop(139.5, 139.5, 140.0), 1920, 1080, 640)
+    assert (crop.x0, crop.y0, crop.scale) == (0, 0, 1.0) and not crop.keeps(1920, 1080)
+    frame = np.random.default_rng(0).integers(0, 255, (1080, 1920), np.uint8)
+    out = crop.apply(frame)
+    assert out.shape == (crop.height, crop.width) and np.array_equal(out, frame[:crop.height, :crop.width])
 
 
 def test_calibration_of_another_size_follows_or_is_refused():
