@@ -12,7 +12,10 @@ own size, re-encoded the same way), against the run's reference model. Figures p
   ``localize`` (wall, 2 threads, loading the reference index left out) and of its feature
   extraction (thread time);
 * localized fraction; camera-centre error against the ground truth (median, p90, mm);
-* median camera-centre distance from the full-size run's poses on the frames both localized.
+* median camera-centre distance from the full-size run's poses on the frames both localized;
+* visibility (the ``visibility`` stage with the working camera and mask): per calyx, the
+  share of its vertices seen over the video; the largest difference from the full-size run
+  over the calyces, in percentage points.
 
     .venv/bin/python scripts/bench_working_size.py /tmp/seeds/seed-31 --video phantom-A_expert \\
         [--frames 150] [--sizes 0,640,400] [--json rows.json]
@@ -35,7 +38,7 @@ import pyarrow.parquet as pq
 import yaml
 
 from calyxcheck import frames as frames_stage
-from calyxcheck import localization
+from calyxcheck import localization, visibility
 from calyxcheck.camera import Camera, camera_center, qt_to_pose
 from calyxcheck.evaluation import ground_truth_errors
 from calyxcheck.synth.tower import tower_camera, towerize
@@ -93,6 +96,13 @@ def run(name: str, video: Path, intrinsics: Path, max_size: int, work: Path, ref
         err = ground_truth_errors(poses, gt)
         row.update(err_median=float(np.median(err)), err_p90=float(np.percentile(err, 90)))
     row["_centres"] = _centres(poses)
+    vis = visibility.main(d / "poses.parquet", ref / "ct_mesh.ply", ref / "vertex_labels.parquet",
+                          ref / "calyces.parquet", intrinsics, d / "mask.png",
+                          d / "visibility.parquet", frames_table=d / "frames.parquet").to_pydict()
+    seen: dict[int, set] = {}
+    for cid, verts in zip(vis["calyx_id"], vis["vertices"]):
+        seen.setdefault(int(cid), set()).update(verts)
+    row["_seen"] = seen
     return row
 
 
@@ -130,20 +140,29 @@ def main(argv=None) -> int:
 
     rows = [run("original", original, intr, 0, work, ref, conf, gt)]
     print(f"{'run':<14} {'working':>9} {'scale':>6} {'frames ms':>9} {'loc ms':>7} {'feat ms':>7} {'loc.':>6} "
-          f"{'err med':>7} {'err p90':>7} {'vs full':>7}", flush=True)
+          f"{'err med':>7} {'err p90':>7} {'vs full':>7} {'seen pp':>7}", flush=True)
     for size in [int(s) for s in args.sizes.split(",")]:
         rows.append(run(f"tower-{size or 'full'}", work / "tower.mp4", tower_json, size, work,
                         ref, conf, gt))
     full = next((r["_centres"] for r in rows if r["run"] == "tower-full"), None)
+    full_seen = next((r["_seen"] for r in rows if r["run"] == "tower-full"), None)
+    calyces = pq.read_table(ref / "calyces.parquet").to_pydict()
+    n_vertices = dict(zip(calyces["calyx_id"], calyces["n_vertices"]))
     for r in rows:
-        c = r.pop("_centres")
+        c, seen = r.pop("_centres"), r.pop("_seen")
+        if full_seen is not None:
+            # per calyx, the share of its vertices seen over the video, against the full-size run
+            diff = [abs(len(seen.get(k, ())) - len(full_seen.get(k, ()))) / n_vertices[k]
+                    for k in n_vertices if n_vertices[k]]
+            r["seen_share_max_diff"] = float(max(diff)) if diff else float("nan")
         if full is not None:
             common = sorted(set(c) & set(full))
             r["vs_full_median_mm"] = (float(np.median([np.linalg.norm(c[f] - full[f]) for f in common]))
                                       if common else float("nan"))
         print(f"{r['run']:<14} {r['size']:>9} {r['scale']:>6.3f} {r['frames_ms']:>9.1f} "
               f"{r['localize_ms']:>7.1f} {r['features_ms']:>7.1f} {r['localized']:>6.3f} {r.get('err_median', float('nan')):>7.3f} "
-              f"{r.get('err_p90', float('nan')):>7.3f} {r.get('vs_full_median_mm', float('nan')):>7.3f}")
+              f"{r.get('err_p90', float('nan')):>7.3f} {r.get('vs_full_median_mm', float('nan')):>7.3f} "
+              f"{100 * r.get('seen_share_max_diff', float('nan')):>7.2f}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
