@@ -29,7 +29,9 @@ def _frames(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     table = main(args.video, out / "images", out / "frames.parquet", out / "mask.png",
-                 {"stride": args.stride, "image_format": args.format}, given_mask=args.mask)
+                 {"stride": args.stride, "image_format": args.format,
+                  **({} if args.max_size is None else {"max_size": args.max_size})},
+                 given_mask=args.mask)
     print(f"{pq.read_metadata(table).num_rows} frames -> {out}/images, {out}/frames.parquet, {out}/mask.png")
     return 0
 
@@ -166,6 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", required=True, help="frame folder (frames.parquet, mask.png, images)")
     f.add_argument("--stride", type=int, default=2)
     f.add_argument("--format", choices=["jpg", "png"], default="jpg")
+    f.add_argument("--max-size", type=int, default=None,
+                   help="working resolution, longest side in px: larger videos are cropped to the "
+                        "field of view and resized (0: the video's own size; default: the "
+                        "frames stage's, 640)")
     f.add_argument("--mask", default=None,
                    help="field-of-view mask (PNG at the video's size, white inside) to use "
                         "instead of detecting the field")

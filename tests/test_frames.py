@@ -625,3 +625,22 @@ def test_interlaced_video_is_found_and_deinterlaced(tmp_path):
     progressive = frames_metadata(extract_frames(
         _write_h264(tmp_path / "prog.mp4", base[::2], np.arange(20) * 40), tmp_path / "prog", stride=1))
     assert not progressive["interlaced"] and progressive["comb_ratio"] < 1.0
+
+
+def test_cli_frames_takes_the_working_size_and_a_mask(tmp_path):
+    """`calyxcheck frames` passes --max-size (default: the stage's 640) and --mask through."""
+    from calyxcheck.cli import main as cli_main
+    from calyxcheck.synth.tower import towerize, write_mask
+
+    src = write_disc_video(tmp_path / "src.mp4", n_frames=6, width=96, height=96, cx=47.5,
+                           cy=47.5, r=46.0)
+    truth = towerize(src, tmp_path / "tower.mp4", shape="octagon", size=(480, 270), max_frames=6)
+    assert cli_main(["frames", str(tmp_path / "tower.mp4"), "--out", str(tmp_path / "a"),
+                     "--stride", "1", "--max-size", "128"]) == 0
+    meta = frames_metadata(tmp_path / "a" / "frames.parquet")
+    assert max(meta["width"], meta["height"]) == 128 and meta["mask_source"] == "detected"
+    mask = write_mask(truth["coverage"], tmp_path / "mask.png")
+    assert cli_main(["frames", str(tmp_path / "tower.mp4"), "--out", str(tmp_path / "b"),
+                     "--stride", "1", "--mask", str(mask)]) == 0
+    meta = frames_metadata(tmp_path / "b" / "frames.parquet")
+    assert (meta["width"], meta["height"]) == (480, 270) and meta["mask_source"] == str(mask)
