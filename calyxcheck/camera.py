@@ -166,7 +166,8 @@ class Camera:
 
 
 # ---------------------------------------------------------------------- working images
-def working_camera(camera: Camera, frames_meta: dict, name: str = "the calibration") -> Camera:
+def working_camera(camera: Camera, frames_meta: dict, name: str = "the calibration",
+                   size: tuple[int, int] | None = None) -> Camera:
     """The calibrated camera of the frames that the frames stage wrote: every stage that pairs
     intrinsics with frames goes through here.
 
@@ -188,12 +189,17 @@ def working_camera(camera: Camera, frames_meta: dict, name: str = "the calibrati
         ``source_width``, ``source_height``, ``crop_x0``, ``crop_y0``, ``scale``.
     name : str
         What to call the calibration in errors (its file).
+    size : (width, height), optional
+        The working frames' size where ``frames_meta`` has none (a table written by hand, whose
+        frames are the video's: the mask's size).
 
     Raises
     ------
     ValueError
         The calibration and the video have different aspect ratios.
     """
+    if size is not None:
+        frames_meta = {"width": size[0], "height": size[1], **frames_meta}
     w, h = int(frames_meta["width"]), int(frames_meta["height"])
     sw = int(frames_meta.get("source_width", w))
     sh = int(frames_meta.get("source_height", h))

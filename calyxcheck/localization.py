@@ -1128,9 +1128,9 @@ def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Pa
     except ReconstructionError as e:
         raise LocalizationError(str(e)) from e
     h, w = mask.shape
-    meta = {"width": w, "height": h, **frames_metadata(table)}  # hand-made tables: the mask's size
     try:
-        camera = working_camera(Camera.load(intrinsics), meta, str(intrinsics))
+        camera = working_camera(Camera.load(intrinsics), frames_metadata(table), str(intrinsics),
+                                size=(w, h))
     except ValueError as e:
         raise LocalizationError(str(e)) from e
     if (camera.width, camera.height) != (w, h):

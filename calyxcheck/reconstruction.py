@@ -1049,9 +1049,9 @@ def reference_camera(sets: list[FrameSet], intrinsics: str | Path) -> Camera:
     cams = []
     for fs in sets:
         mask = cv2.imread(str(fs.mask), cv2.IMREAD_GRAYSCALE)
-        size = {} if mask is None else {"width": mask.shape[1], "height": mask.shape[0]}
+        size = None if mask is None else (mask.shape[1], mask.shape[0])
         try:
-            cams.append(working_camera(base, {**size, **frames_metadata(fs.table)}, str(intrinsics)))
+            cams.append(working_camera(base, frames_metadata(fs.table), str(intrinsics), size=size))
         except (ValueError, KeyError) as e:
             raise ReconstructionError(f"{fs.table}: {e}") from e
     for fs, cam in zip(sets[1:], cams[1:]):

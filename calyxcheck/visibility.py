@@ -692,9 +692,8 @@ def load_camera_and_mask(intrinsics_json: str | os.PathLike,
         raise ValueError(f"{mask_png}: the mask is empty (no pixel > 127)")
     h, w = mask.shape
     if frames_table is not None:
-        # a table without size metadata (written by hand) holds frames of the mask's size
-        meta = {"width": w, "height": h, **frames_metadata(frames_table)}
-        camera = working_camera(camera, meta, str(intrinsics_json))
+        camera = working_camera(camera, frames_metadata(frames_table), str(intrinsics_json),
+                                size=(w, h))
         if (w, h) != (camera.width, camera.height):
             raise ValueError(f"{mask_png}: mask size {w}x{h} is not the size of the frames in "
                              f"{frames_table} ({camera.width}x{camera.height})")

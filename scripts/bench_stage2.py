@@ -79,8 +79,9 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     index, mesh, inside, calyces = cache[ref]
     frames, raw_mask = _frames(results / "frames" / video, width, conf["min_sharpness_rel"], max_frames)
     h, w = raw_mask.shape
-    meta = {"width": w, "height": h, **frames_metadata(results / "frames" / video / "frames.parquet")}
-    camera = working_camera(Camera.load(intrinsics), meta, str(intrinsics))
+    camera = working_camera(Camera.load(intrinsics),
+                            frames_metadata(results / "frames" / video / "frames.parquet"),
+                            str(intrinsics), size=(w, h))
     erode = np.ones((9, 9), np.uint8)  # reconstruction.feature_mask's 4 px erosion
     feat_mask = cv2.erode((raw_mask > 127).astype(np.uint8) * 255, erode)
 
