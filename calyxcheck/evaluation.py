@@ -59,6 +59,29 @@ def _centres(poses) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return frame, loc, interp, centres
 
 
+def measured_centres(poses) -> dict[int, np.ndarray]:
+    """frame -> (3,) camera centre (mm) of the localized frames that are not interpolated."""
+    frame, loc, interp, centres = _centres(poses)
+    return {int(f): c for f, c, keep in zip(frame, centres, loc & ~interp) if keep}
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two (h, w) bool masks."""
+    return float((a & b).sum()) / float(max((a | b).sum(), 1))
+
+
+def best_shift_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, int, int]:
+    """IoU of (h, w) bool masks ``a`` and ``b`` at the translation ``(dx, dy)`` px of ``b`` that
+    maximises their overlap (circular cross-correlation), and that translation."""
+    fa, fb = a.astype(np.float32), b.astype(np.float32)
+    corr = np.fft.ifft2(np.fft.fft2(fa) * np.conj(np.fft.fft2(fb))).real
+    dy, dx = np.unravel_index(int(np.argmax(corr)), corr.shape)
+    inter = float(corr.max())
+    h, w = a.shape
+    return inter / (fa.sum() + fb.sum() - inter), int(dx if dx <= w // 2 else dx - w), \
+        int(dy if dy <= h // 2 else dy - h)
+
+
 def _with_truth(poses, gt_path):
     frame, loc, interp, est = _centres(poses)
     gt_frame, gt_c = read_pose_table(gt_path)

@@ -26,25 +26,11 @@ from pathlib import Path
 import cv2  # before pycolmap (see environment-notes.md)
 import numpy as np
 
+from calyxcheck.evaluation import best_shift_iou, mask_iou
 from calyxcheck.frames import extract_frames, frames_metadata
 from calyxcheck.synth.tower import SHAPES, images_to_video, towerize
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum()) / float(max((a | b).sum(), 1))
-
-
-def _best_shift_iou(a: np.ndarray, b: np.ndarray) -> tuple[float, int, int]:
-    """IoU of ``a`` and ``b`` at the translation of ``b`` that maximises their overlap."""
-    fa, fb = a.astype(np.float32), b.astype(np.float32)
-    corr = np.fft.ifft2(np.fft.fft2(fa) * np.conj(np.fft.fft2(fb))).real
-    dy, dx = np.unravel_index(int(np.argmax(corr)), corr.shape)
-    inter = float(corr.max())
-    h, w = a.shape
-    return inter / (fa.sum() + fb.sum() - inter), int(dx if dx <= w // 2 else dx - w), \
-        int(dy if dy <= h // 2 else dy - h)
 
 
 def detect(video: Path, out: Path, stride: int) -> tuple[dict, np.ndarray, float]:
@@ -65,7 +51,7 @@ def tower_rows(video: Path, out: Path, n_frames: int, stride: int) -> list[dict]
         meta, mask, seconds = detect(folder / "tower.mp4", folder, stride)
         field = truth["coverage"] >= 0.5
         rows.append({"data": f"tower {shape}", "found": meta["mask_shape"],
-                     "vertices": len(meta.get("mask_outline", [])), "iou": _iou(mask, field),
+                     "vertices": len(meta.get("mask_outline", [])), "iou": mask_iou(mask, field),
                      "overlay_px_in_mask": int((mask & truth["overlay"]).sum()),
                      "ms_per_frame": 1000 * seconds / max(len(range(0, truth["n_frames"], stride)), 1)})
     return rows
@@ -81,9 +67,9 @@ def sinus_row(folder: Path, out: Path) -> dict | None:
     images_to_video(files, out / "sinus.mp4", 10.0)
     meta, mask, seconds = detect(out / "sinus.mp4", out, 1)
     published = cv2.imread(str(folder / "undistorted_mask.jpg"), cv2.IMREAD_GRAYSCALE) > 127
-    shifted, dx, dy = _best_shift_iou(mask, published)
+    shifted, dx, dy = best_shift_iou(mask, published)
     return {"data": "sinus (real)", "found": meta["mask_shape"],
-            "vertices": len(meta.get("mask_outline", [])), "iou": _iou(mask, published),
+            "vertices": len(meta.get("mask_outline", [])), "iou": mask_iou(mask, published),
             "iou_best_shift": shifted, "best_shift_px": [dx, dy],
             "ms_per_frame": 1000 * seconds / len(files)}
 

@@ -45,7 +45,8 @@ import pyarrow.parquet as pq
 
 from calyxcheck import frames as frames_stage
 from calyxcheck import localization
-from calyxcheck.camera import Camera, camera_center, qt_to_pose
+from calyxcheck.camera import Camera
+from calyxcheck.evaluation import best_shift_iou, mask_iou, measured_centres
 from calyxcheck.reconstruction import FrameSet, ReconstructionError, reconstruct, reference_camera
 from calyxcheck.registration import apply_similarity, umeyama
 from calyxcheck.synth.tower import images_to_video
@@ -61,16 +62,6 @@ def published(folder: Path) -> tuple[Camera, np.ndarray]:
     centres = np.array([[poses[f"poses[{i}]"]["position"][k] for k in "xyz"]
                         for i in range(len(poses))], float)
     return Camera(1920, 1080, fx, fy, cx, cy), centres
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum()) / float(max((a | b).sum(), 1))
-
-
-def _best_shift_iou(a: np.ndarray, b: np.ndarray) -> float:
-    fa, fb = a.astype(np.float32), b.astype(np.float32)
-    inter = float(np.fft.ifft2(np.fft.fft2(fa) * np.conj(np.fft.fft2(fb))).real.max())
-    return inter / (fa.sum() + fb.sum() - inter)
 
 
 def run(video: Path, camera: Camera, size: int, work: Path, folder: Path, ref_centres: np.ndarray,
@@ -93,7 +84,7 @@ def run(video: Path, camera: Camera, size: int, work: Path, folder: Path, ref_ce
     back = src_mask.transformed(-x0 * s, -y0 * s, 1.0 / s) if s != 1.0 or x0 or y0 else src_mask
     mine = back.mask(meta["source_width"], meta["source_height"]) > 0
     pub = cv2.imread(str(folder / "undistorted_mask.jpg"), cv2.IMREAD_GRAYSCALE) > 127
-    row.update(mask_iou=_iou(mine, pub), mask_iou_best_shift=_best_shift_iou(mine, pub))
+    row.update(mask_iou=mask_iou(mine, pub), mask_iou_best_shift=best_shift_iou(mine, pub)[0])
 
     intr = d / "intrinsics.json"
     camera.save(intr)
@@ -133,18 +124,10 @@ def run(video: Path, camera: Camera, size: int, work: Path, folder: Path, ref_ce
     t0 = time.perf_counter()
     localization.main(d, ref, intr, d / "poses.parquet", threads=2)
     row["localize_s_per_frame"] = (time.perf_counter() - t0) / n_images
-    loc = _centres(pq.read_table(d / "poses.parquet"))
+    loc = measured_centres(pq.read_table(d / "poses.parquet"))
     mean, worst = fit(loc)
     row.update(localized=len(loc), all_mean_of_extent=mean, all_max_of_extent=worst)
     return row
-
-
-def _centres(poses) -> dict[int, np.ndarray]:
-    """frame -> (3,) camera centre of the localized, not interpolated frames."""
-    cols = poses.to_pydict()
-    return {int(f): camera_center(*qt_to_pose(np.array([cols[k][i] for k in
-                                                         ("qw", "qx", "qy", "qz", "tx", "ty", "tz")])))[0]
-            for i, f in enumerate(cols["frame"]) if cols["localized"][i] and not cols["interpolated"][i]}
 
 
 def main(argv=None) -> int:

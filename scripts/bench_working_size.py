@@ -39,8 +39,8 @@ import yaml
 
 from calyxcheck import frames as frames_stage
 from calyxcheck import localization, visibility
-from calyxcheck.camera import Camera, camera_center, qt_to_pose
-from calyxcheck.evaluation import ground_truth_errors
+from calyxcheck.camera import Camera
+from calyxcheck.evaluation import ground_truth_errors, measured_centres
 from calyxcheck.synth.tower import tower_camera, towerize
 
 
@@ -58,17 +58,6 @@ def _reencode(src: Path, out: Path, max_frames: int) -> None:
         n += 1
     cap.release()
     writer.release()
-
-
-def _centres(poses) -> dict[int, np.ndarray]:
-    """frame -> (3,) camera centre (mm) of the localized, not interpolated frames."""
-    cols = poses.to_pydict()
-    out = {}
-    for i, f in enumerate(cols["frame"]):
-        if cols["localized"][i] and not cols["interpolated"][i]:
-            qt = np.array([cols[k][i] for k in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")])
-            out[int(f)] = camera_center(*qt_to_pose(qt))[0]
-    return out
 
 
 def run(name: str, video: Path, intrinsics: Path, max_size: int, work: Path, ref: Path,
@@ -95,7 +84,7 @@ def run(name: str, video: Path, intrinsics: Path, max_size: int, work: Path, ref
     if gt is not None and gt.is_file():
         err = ground_truth_errors(poses, gt)
         row.update(err_median=float(np.median(err)), err_p90=float(np.percentile(err, 90)))
-    row["_centres"] = _centres(poses)
+    row["_centres"] = measured_centres(poses)
     vis = visibility.main(d / "poses.parquet", ref / "ct_mesh.ply", ref / "vertex_labels.parquet",
                           ref / "calyces.parquet", intrinsics, d / "mask.png",
                           d / "visibility.parquet", frames_table=d / "frames.parquet").to_pydict()

@@ -644,3 +644,15 @@ def test_cli_frames_takes_the_working_size_and_a_mask(tmp_path):
                      "--stride", "1", "--mask", str(mask)]) == 0
     meta = frames_metadata(tmp_path / "b" / "frames.parquet")
     assert (meta["width"], meta["height"]) == (480, 270) and meta["mask_source"] == str(mask)
+
+
+def test_mask_iou_and_its_best_shift():
+    """The benchmarks' mask comparison: a disc against itself moved by (7, -4) px has IoU < 1
+    as given and 1 at the shift that undoes the move."""
+    from calyxcheck.evaluation import best_shift_iou, mask_iou
+
+    a = disc_coverage(120, 100, 60.0, 50.0, 30.0) > 0.5
+    b = np.roll(np.roll(a, -4, axis=0), 7, axis=1)
+    assert mask_iou(a, b) < 0.8 and mask_iou(a, a) == 1.0
+    iou, dx, dy = best_shift_iou(a, b)
+    assert iou == pytest.approx(1.0, abs=1e-4) and (dx, dy) == (-7, 4)
