@@ -95,6 +95,13 @@ DEFAULT_CONF = {
     # seed 11 B, 2-4 % of those with 15-29 inliers joined places > 15 mm apart (none above 30),
     # and they misplaced a whole stretch of both videos
     "retrieval_min_inliers": 30,
+    # ... and never between two EM-tracked keyframes whose sensors were further apart than this
+    # (mm; None: no limit), as COLMAP's spatial matcher does with GPS. A look-alike place
+    # verifies with >= 30 inliers too: on 6 demo phantoms, 35 such loop pairs (none correct under
+    # the ground truth) joined cameras 16.9-48.6 mm apart and folded a stretch of both videos in
+    # 4 of them, while 9563 correct loop pairs joined cameras <= 6.2 mm apart at the 99th
+    # percentile and one at 16.3 mm (diagnosis: environment-notes.md, "look-alike places")
+    "retrieval_max_prior_distance_mm": 12.0,
     "ransac_px": 1.0,               # essential-matrix RANSAC threshold, px
     "mapper": "incremental",        # incremental | global
     # incremental mapper: a frame registers on >= this many PnP inliers / this inlier share.
@@ -286,11 +293,15 @@ def _matches_and_motion(ref: Features, f: Features) -> tuple[int, float]:
     return len(m), float(np.median(np.linalg.norm(ref.keypoints[m[:, 0]] - f.keypoints[m[:, 1]], axis=1)))
 
 
-def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[int, int]]:
+def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray,
+               positions: np.ndarray | None = None) -> list[tuple[int, int]]:
     """Sequential pairs within each video plus retrieval pairs; (i, j) with i < j, unique.
 
     videos : (n,) video id per keyframe, in video order; vlad : (n, D) L2-normalised global
-    descriptors (VLAD or NetVLAD).
+    descriptors (VLAD or NetVLAD); positions : (n, 3) EM position priors, mm, NaN where a
+    keyframe has none. A retrieval pair of two keyframes with priors further apart than
+    ``conf['retrieval_max_prior_distance_mm']`` is not made: the next most similar keyframe
+    within reach takes its place. Sequential pairs are never dropped.
     """
     n = len(videos)
     pairs: set[tuple[int, int]] = set()
@@ -301,12 +312,24 @@ def make_pairs(videos: list[str], conf: dict, vlad: np.ndarray) -> list[tuple[in
                 pairs.add((i, j))
     if conf["retrieval_k"] > 0 and n > 1:
         idx = np.arange(n)
-        near = (vid[:, None] == vid[None, :]) & (np.abs(idx[:, None] - idx[None, :]) <= conf["sequential_overlap"])
-        for i, row in enumerate(top_k(vlad, vlad, conf["retrieval_k"], exclude=near)):
+        skip = (vid[:, None] == vid[None, :]) & (np.abs(idx[:, None] - idx[None, :]) <= conf["sequential_overlap"])
+        skip |= too_far(positions, conf.get("retrieval_max_prior_distance_mm"), n)
+        for i, row in enumerate(top_k(vlad, vlad, conf["retrieval_k"], exclude=skip)):
             for j in row:
-                if not near[i, j]:  # top_k pads with excluded ones when fewer are left (short videos)
+                if not skip[i, j]:  # top_k pads with excluded ones when fewer are left (short videos)
                     pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
+
+
+def too_far(positions: np.ndarray | None, max_mm: float | None, n: int) -> np.ndarray:
+    """(n, n) bool: True where both keyframes have a position prior (``positions`` (n, 3) mm,
+    NaN rows: none) and they are more than ``max_mm`` apart; all False without either."""
+    if positions is None or max_mm is None:
+        return np.zeros((n, n), bool)
+    p = np.asarray(positions, float).reshape(n, 3)
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)  # NaN where either lacks a prior
+    with np.errstate(invalid="ignore"):
+        return d > float(max_mm)
 
 
 def mapped_names(keyframes_parquet: Path) -> list[str] | None:
@@ -413,13 +436,14 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
     mapped = np.array([k.mapped for k in keyframes], bool)
     priors = (position_priors(keyframes, videos, em_tracks or {})
               if conf["em_position_priors"] else {})
+    positions = np.array([priors.get(n, (np.nan,) * 3) for n in names], float).reshape(len(names), 3)
     timings.update(matching_s=0.0, mapping_s=0.0)
     strided_first = None
     while True:
         t = time.perf_counter()
         sub = np.flatnonzero(mapped)
         sub_videos = [videos[k] for k in sub]
-        pairs = {(int(sub[i]), int(sub[j])) for i, j in make_pairs(sub_videos, conf, vlad[sub])}
+        pairs = {(int(sub[i]), int(sub[j])) for i, j in make_pairs(sub_videos, conf, vlad[sub], positions[sub])}
         # the retrieval pairs that are not sequential neighbours: loop closures, held to
         # retrieval_min_inliers (a look-alike place elsewhere in the phantom verifies with few)
         loops = pairs - {(int(sub[i]), int(sub[j]))

@@ -171,6 +171,29 @@ def test_pairs_are_sequential_within_videos_plus_retrieval():
     assert all(i < j for i, j in few) and set(few) == {(0, 1), (0, 2), (1, 2), (1, 3), (2, 3), (0, 3)}
 
 
+def test_retrieval_pairs_stay_within_reach_of_the_position_priors():
+    """A look-alike keyframe whose EM prior is far away is not paired; the next most similar
+    one within reach takes its place; keyframes without a prior are paired as before."""
+    videos = ["a"] * 5 + ["b"] * 5
+    rng = np.random.default_rng(0)
+    vlad = rng.standard_normal((10, 16)).astype(np.float32)
+    vlad[9] = vlad[0] + 0.01   # looks like a's first, but 40 mm away
+    vlad[8] = vlad[0] + 0.3    # looks a little less alike, and is 5 mm away
+    vlad /= np.linalg.norm(vlad, axis=1, keepdims=True)
+    pos = np.zeros((10, 3))
+    pos[9] = [40.0, 0, 0]
+    pos[8] = [5.0, 0, 0]
+    conf = {"sequential_overlap": 2, "retrieval_k": 1, "retrieval_max_prior_distance_mm": 12.0}
+    pairs = make_pairs(videos, conf, vlad, pos)
+    assert (0, 9) not in pairs and (0, 8) in pairs
+    far = [p for p in pairs if np.linalg.norm(pos[p[0]] - pos[p[1]]) > 12]
+    assert all(abs(i - j) <= 2 and videos[i] == videos[j] for i, j in far)  # sequential only
+    # without a prior on keyframe 9, or without the limit, the look-alike is paired again
+    pos[9] = np.nan
+    assert (0, 9) in make_pairs(videos, conf, vlad, pos)
+    assert (0, 9) in make_pairs(videos, dict(conf, retrieval_max_prior_distance_mm=None), vlad, pos)
+
+
 def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):
     img_dir = tmp_path / "frames" / name / "images"
     img_dir.mkdir(parents=True)

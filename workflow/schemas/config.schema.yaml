@@ -400,6 +400,16 @@ properties:
         type: integer
         minimum: 5
         default: 30
+      retrieval_max_prior_distance_mm:
+        description: >-
+          Two EM-tracked keyframes whose sensor positions are further apart than this (mm) are
+          never a retrieval pair; the next most similar keyframe within reach is taken instead
+          (COLMAP's spatial matcher does the same with GPS). A look-alike place verifies with
+          30 inliers and more too, and one such pair can fold a stretch of the model. null: no
+          limit. Keyframes without a prior are paired as without it.
+        type: [number, "null"]
+        exclusiveMinimum: 0
+        default: 12.0
       ransac_px:
         description: Essential-matrix RANSAC threshold (px) of the two-view verification.
         type: number
