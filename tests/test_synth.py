@@ -209,6 +209,51 @@ def test_texture_setting_changes_feature_count(phantom):
     assert counts["dense"] > 2.5 * counts["realistic"], counts
 
 
+def _wall_view(tex: WallTexture, y0: float, z0: float, x: float = 20.0, size_mm: float = 10.0,
+               step_mm: float = 0.04) -> np.ndarray:
+    """(n, n) uint8: the texture of a wall facing +x, size_mm square from (x, y0, z0), sampled
+    every step_mm (about what a 256 px frame shows of a wall 5 mm away)."""
+    g = np.arange(0.0, size_mm, step_mm)
+    Y, Z = np.meshgrid(g, g)
+    p = np.c_[np.full(Y.size, x), y0 + Y.ravel(), z0 + Z.ravel()]
+    a = tex.albedo(p, np.tile([1.0, 0.0, 0.0], (len(p), 1)), np.full(len(p), step_mm))[:, 1]
+    return cv2.normalize(a.reshape(Y.shape), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+def _homography_inliers(a: np.ndarray, b: np.ndarray) -> int:
+    sift = cv2.SIFT_create()
+    ka, da = sift.detectAndCompute(a, None)
+    kb, db = sift.detectAndCompute(b, None)
+    m = [x[0] for x in cv2.BFMatcher().knnMatch(da, db, k=2)
+         if len(x) == 2 and x[0].distance < 0.8 * x[1].distance]
+    if len(m) < 8:
+        return 0
+    pa = np.float32([ka[x.queryIdx].pt for x in m])
+    pb = np.float32([kb[x.trainIdx].pt for x in m])
+    _, inl = cv2.findHomography(pa, pb, cv2.RANSAC, 2.0)
+    return 0 if inl is None else int(inl.sum())
+
+
+def test_wall_texture_has_no_copies_a_tile_period_away():
+    """The fine texture comes from 16 mm periodic tiles. Read through the per-cell random
+    offsets, a wall view and the view one or two periods away along the tile axes share no more
+    SIFT matches than chance (before the cells: 21-259 homography inliers, median ~120, enough
+    for a false loop closure), while the same place seen 2 mm aside still matches well, which
+    shows the check can see a copy."""
+    from calyxcheck.synth.texture import TILE_MM
+
+    tex = WallTexture.bake(3, np.zeros(3), np.full(3, 80.0))
+    rng = np.random.default_rng(1)
+    copies, same = [], []
+    for y0, z0 in rng.uniform(10.0, 40.0, (6, 2)):
+        view = _wall_view(tex, y0, z0)
+        same.append(_homography_inliers(view, _wall_view(tex, y0 + 2.0, z0 + 1.0)))
+        for dy, dz in ((1, 0), (0, 1), (1, 1), (2, 0)):
+            copies.append(_homography_inliers(view, _wall_view(tex, y0 + dy * TILE_MM, z0 + dz * TILE_MM)))
+    assert min(same) >= 100, same
+    assert np.median(copies) <= 20 and max(copies) <= 40, sorted(copies)
+
+
 # ---------------------------------------------------------------------- trajectories
 @pytest.mark.parametrize("seed", SEEDS)
 def test_skipped_calyces_are_never_entered_and_glances_stay_out_of_the_cup(seed):

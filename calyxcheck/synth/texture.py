@@ -6,8 +6,19 @@ prototype, so the texture is baked once per phantom:
 * three periodic 2-D albedo tiles (one per projection plane) holding the fine detail — mucosal
   grain, sparse vessels — at ~16 µm per texel, each with a box-filtered mip pyramid so that a
   distant wall is not aliased (aliasing would flicker frame to frame, which real video does not);
-* a coarse 3-D volume (1 mm grid over the phantom) holding soft colour patches and a domain warp
-  that breaks the tiles' periodicity, so no two places of the phantom look the same.
+* a coarse 3-D volume (1 mm grid over the phantom) holding soft colour patches and a gentle
+  domain warp;
+* per projection plane, a lattice of CELL_MM cells, each reading the tile at its own random
+  offset, blended across the cell borders by a variance-preserving weighting (Heitz & Neyret,
+  "High-performance by-example noise", 2018), so that the texture does not repeat anywhere in
+  the phantom.
+
+The cells matter. With the tiles alone, every wall patch had exact copies TILE_MM apart along
+the tile axes (the smooth warp only shifts a copy by a millimetre or two, which a feature
+matcher does not notice): on 6 demo phantoms 35 loop-closure pairs of the reference videos, each
+verified with 30-77 inliers, joined such copies 17-50 mm apart, and in 4 of the 6 they folded a
+stretch of the reference model. A silicone phantom's pigment or a urothelium does not repeat
+like that.
 
 Two realism settings: ``realistic`` (the default: soft patches, sparse vessels, low-contrast
 grain — what a silicone phantom or urothelium looks like, hard for feature matching) and
@@ -24,6 +35,9 @@ from scipy.ndimage import gaussian_filter
 
 TILE_PX = 1024
 TILE_MM = 16.0
+CELL_MM = 4.0           # one random tile offset per cell of this size, per projection plane
+CELL_BLEND = 0.15       # share of a cell, at each border, over which it blends into the next
+CELL_GRID = 64          # offsets table per plane: CELL_GRID^2 cells, 256 mm before it repeats
 VOLUME_STEP_MM = 1.0
 PLANE_AXES = np.array([[1, 2], [0, 2], [0, 1]])  # tile k spans these world axes
 TEXTURES = ("realistic", "dense")
@@ -104,6 +118,8 @@ class WallTexture:
     volume_origin: np.ndarray      # (3,) mm
     base_rgb: np.ndarray           # (3,) albedo of the wall
     patch_amp: float
+    cell_offsets: np.ndarray       # (3, CELL_GRID, CELL_GRID, 2) float64: tile-unit offsets
+    tile_mean: np.ndarray          # (3, 3) float64: mean texel per plane and channel
     _flat_cache: tuple | None = None
 
     @classmethod
@@ -118,7 +134,10 @@ class WallTexture:
         vol = np.stack([gaussian_filter(rng.standard_normal(shape), s) for s in (3.0, 6.0, 6.0)], -1)
         vol /= vol.reshape(-1, 3).std(0) + 1e-12
         patch_amp = 0.22 if kind == "realistic" else 0.10
-        return cls(mips, vol.astype(np.float32), lo, np.array([0.86, 0.58, 0.52]), patch_amp)
+        offsets = rng.uniform(0.0, 1.0, (3, CELL_GRID, CELL_GRID, 2))  # drawn last: the rest as before
+        tile_mean = np.array([m[0].reshape(-1, 3).mean(0) for m in mips], np.float64)
+        return cls(mips, vol.astype(np.float32), lo, np.array([0.86, 0.58, 0.52]), patch_amp,
+                   offsets, tile_mean)
 
     def albedo(self, p: np.ndarray, normal: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
         """Albedo at wall points.
@@ -126,7 +145,8 @@ class WallTexture:
         The volume is interpolated trilinearly (clamped at its border), the two strongest of
         the three triplanar projections (weights |n|^4; the third carries < 10 % almost
         everywhere) are looked up bilinearly in the periodic tiles at the two mip levels around
-        the pixel's footprint, and blended. One compiled pass per point (:func:`_albedo_kernel`):
+        the pixel's footprint, each through its plane's cell lattice (one to four cells near a
+        border, blended so as to keep the texture's variance), and blended. One compiled pass per point (:func:`_albedo_kernel`):
         the same arithmetic in NumPy was half of the renderer's time.
 
         Parameters
@@ -144,7 +164,9 @@ class WallTexture:
         _albedo_kernel(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(normal, np.float64),
                        np.ascontiguousarray(footprint_mm, np.float64), self.volume,
                        self.volume_origin.astype(np.float64), flat, offsets,
-                       self.base_rgb.astype(np.float64), float(self.patch_amp), out)
+                       self.base_rgb.astype(np.float64), float(self.patch_amp),
+                       np.ascontiguousarray(self.cell_offsets, np.float64),
+                       np.ascontiguousarray(self.tile_mean, np.float64), out)
         return out
 
     def _flat(self) -> tuple[np.ndarray, np.ndarray]:
@@ -180,11 +202,70 @@ def _tile_bilinear(flat, base, n, u, v, out3, weight):
 
 
 @njit(cache=True, nogil=True)
-def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb, patch_amp, out):
+def _cell_weights(s, w, c):
+    """1-D cell blend at cell coordinate ``s``: writes the (up to 2) cells ``c`` (2,) int64 and
+    their weights ``w`` (2,), summing to 1; returns how many. A cell has weight 1 inside and
+    blends with its neighbour (smoothstep) over CELL_BLEND of its width at each border, 0.5
+    each on the border itself."""
+    i = np.floor(s)
+    f = s - i
+    c[0] = int(i)
+    if f < CELL_BLEND:
+        x = f / CELL_BLEND
+        w[0] = 0.5 + 0.5 * x * x * (3.0 - 2.0 * x)
+        w[1] = 1.0 - w[0]
+        c[1] = c[0] - 1
+        return 2
+    if f > 1.0 - CELL_BLEND:
+        x = (1.0 - f) / CELL_BLEND
+        w[0] = 0.5 + 0.5 * x * x * (3.0 - 2.0 * x)
+        w[1] = 1.0 - w[0]
+        c[1] = c[0] + 1
+        return 2
+    w[0] = 1.0
+    return 1
+
+
+@njit(cache=True, nogil=True)
+def _tile_cells(flat, base0, n0, base1, n1, lf, u, v, k, cell_offsets, mean, out3, weight,
+                tmp, wu, wv, cu, cv):
+    """Add ``weight`` x the texel at tile units (u, v) of plane ``k``'s tile, between its mip
+    levels at rows ``base0`` (size n0) and ``base1`` (n1) in the ratio ``lf``, read through the
+    plane's cell lattice, into ``out3`` (3,): per covering cell, the bilinear lookups at
+    (u, v) + the cell's offset; the cells' values blended as
+    mean + sum w_i (T_i - mean) / sqrt(sum w_i^2), which keeps the texture's contrast where
+    cells overlap."""
+    scale = TILE_MM / CELL_MM
+    nu = _cell_weights(u * scale, wu, cu)
+    nv = _cell_weights(v * scale, wv, cv)
+    m = CELL_GRID - 1
+    for ch in range(3):
+        tmp[ch] = 0.0
+    w2 = 0.0
+    wsum = 0.0
+    for a in range(nu):
+        for b in range(nv):
+            wc = wu[a] * wv[b]
+            w2 += wc * wc
+            wsum += wc
+            iu, iv = cu[a] & m, cv[b] & m
+            uu = u + cell_offsets[k, iu, iv, 0]
+            vv = v + cell_offsets[k, iu, iv, 1]
+            _tile_bilinear(flat, base0, n0, uu, vv, tmp, wc * (1.0 - lf))
+            _tile_bilinear(flat, base1, n1, uu, vv, tmp, wc * lf)
+    g = 1.0 / np.sqrt(w2)
+    for ch in range(3):
+        out3[ch] += weight * (mean[k, ch] + g * (tmp[ch] - wsum * mean[k, ch]))
+
+
+@njit(cache=True, nogil=True)
+def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb, patch_amp,
+                   cell_offsets, tile_mean, out):
     """:meth:`WallTexture.albedo` for every point; writes ``out`` (n, 3) float32.
 
     p, normal : (n, 3) float64; footprint : (n,) mm; volume : (nx, ny, nz, 3) float32 on the
-    VOLUME_STEP_MM grid from ``origin`` (3,); flat, offsets : :meth:`WallTexture._flat`.
+    VOLUME_STEP_MM grid from ``origin`` (3,); flat, offsets : :meth:`WallTexture._flat`;
+    cell_offsets (3, CELL_GRID, CELL_GRID, 2), tile_mean (3, 3): :class:`WallTexture`.
     """
     nx, ny, nz = volume.shape[0], volume.shape[1], volume.shape[2]
     dims = (nx, ny, nz)
@@ -196,6 +277,9 @@ def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb
     w = np.empty(3)
     idx = np.empty(3, np.int64)
     frac = np.empty(3)
+    tmp = np.empty(3)
+    wu, wv = np.empty(2), np.empty(2)
+    cu, cv = np.empty(2, np.int64), np.empty(2, np.int64)
     for i in range(p.shape[0]):
         # coarse volume: trilinear, coordinates clamped to the grid
         for a in range(3):
@@ -244,8 +328,8 @@ def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb
             wk = w[k] / wsum
             u = pw[PLANE_AXES[k, 0]] / TILE_MM
             v = pw[PLANE_AXES[k, 1]] / TILE_MM
-            _tile_bilinear(flat, offsets[k, l0], n0, u, v, acc, wk * (1.0 - lf))
-            _tile_bilinear(flat, offsets[k, l0 + 1], n1, u, v, acc, wk * lf)
+            _tile_cells(flat, offsets[k, l0], n0, offsets[k, l0 + 1], n1, lf, u, v, k,
+                        cell_offsets, tile_mean, acc, wk, tmp, wu, wv, cu, cv)
         patch = 1.0 + patch_amp * np.tanh(vol[0])
         for ch in range(3):
             out[i, ch] = min(max(acc[ch] * patch * base_rgb[ch], 0.0), 1.0)
