@@ -236,10 +236,11 @@ def _homography_inliers(a: np.ndarray, b: np.ndarray) -> int:
 
 def test_wall_texture_has_no_copies_a_tile_period_away():
     """The fine texture comes from 16 mm periodic tiles. Read through the per-cell random
-    offsets, a wall view and the view one or two periods away along the tile axes share no more
-    SIFT matches than chance (before the cells: 21-259 homography inliers, median ~120, enough
-    for a false loop closure), while the same place seen 2 mm aside still matches well, which
-    shows the check can see a copy."""
+    offsets, a wall view and the view one or two periods away along the tile axes, or on a
+    parallel wall further along the projection axis, share no more SIFT matches than chance
+    (before the cells: 21-259 homography inliers a period away, median ~120, enough for a false
+    loop closure), while the same place seen 2 mm aside still matches well, which shows the
+    check can see a copy."""
     from calyxcheck.synth.texture import TILE_MM
 
     tex = WallTexture.bake(3, np.zeros(3), np.full(3, 80.0))
@@ -250,6 +251,8 @@ def test_wall_texture_has_no_copies_a_tile_period_away():
         same.append(_homography_inliers(view, _wall_view(tex, y0 + 2.0, z0 + 1.0)))
         for dy, dz in ((1, 0), (0, 1), (1, 1), (2, 0)):
             copies.append(_homography_inliers(view, _wall_view(tex, y0 + dy * TILE_MM, z0 + dz * TILE_MM)))
+        # a parallel wall 7 mm further along the projection axis (a projection repeats there)
+        copies.append(_homography_inliers(view, _wall_view(tex, y0, z0, x=27.0)))
     assert min(same) >= 100, same
     assert np.median(copies) <= 20 and max(copies) <= 40, sorted(copies)
 

@@ -8,14 +8,15 @@ prototype, so the texture is baked once per phantom:
   distant wall is not aliased (aliasing would flicker frame to frame, which real video does not);
 * a coarse 3-D volume (1 mm grid over the phantom) holding soft colour patches and a gentle
   domain warp;
-* per projection plane, a lattice of CELL_MM cells, each reading the tile at its own random
+* per projection plane, a 3-D lattice of CELL_MM cells, each reading the tile at its own random
   offset, blended across the cell borders by a variance-preserving weighting (Heitz & Neyret,
   "High-performance by-example noise", 2018), so that the texture does not repeat anywhere in
-  the phantom.
+  the phantom. The lattice is 3-D because a projection alone repeats along its axis: two
+  parallel walls facing that axis, a few mm apart, would show the same pattern.
 
 The cells matter. With the tiles alone, every wall patch had exact copies TILE_MM apart along
 the tile axes (the smooth warp only shifts a copy by a millimetre or two, which a feature
-matcher does not notice): on 6 demo phantoms 35 loop-closure pairs of the reference videos, each
+matcher does not notice): on 6 demo phantoms 32 loop-closure pairs of the reference videos, each
 verified with 30-77 inliers, joined such copies 17-50 mm apart, and in 4 of the 6 they folded a
 stretch of the reference model. A silicone phantom's pigment or a urothelium does not repeat
 like that.
@@ -37,7 +38,8 @@ TILE_PX = 1024
 TILE_MM = 16.0
 CELL_MM = 4.0           # one random tile offset per cell of this size, per projection plane
 CELL_BLEND = 0.15       # share of a cell, at each border, over which it blends into the next
-CELL_GRID = 64          # offsets table per plane: CELL_GRID^2 cells, 256 mm before it repeats
+CELL_GRID = 64          # offsets table per plane: CELL_GRID^2 cells across, 256 mm before it repeats
+CELL_DEPTH = 32         # ... and CELL_DEPTH cells along the projection axis, 128 mm
 VOLUME_STEP_MM = 1.0
 PLANE_AXES = np.array([[1, 2], [0, 2], [0, 1]])  # tile k spans these world axes
 TEXTURES = ("realistic", "dense")
@@ -118,7 +120,7 @@ class WallTexture:
     volume_origin: np.ndarray      # (3,) mm
     base_rgb: np.ndarray           # (3,) albedo of the wall
     patch_amp: float
-    cell_offsets: np.ndarray       # (3, CELL_GRID, CELL_GRID, 2) float64: tile-unit offsets
+    cell_offsets: np.ndarray       # (3, CELL_GRID, CELL_GRID, CELL_DEPTH, 2) float64: tile units
     tile_mean: np.ndarray          # (3, 3) float64: mean texel per plane and channel
     _flat_cache: tuple | None = None
 
@@ -134,7 +136,7 @@ class WallTexture:
         vol = np.stack([gaussian_filter(rng.standard_normal(shape), s) for s in (3.0, 6.0, 6.0)], -1)
         vol /= vol.reshape(-1, 3).std(0) + 1e-12
         patch_amp = 0.22 if kind == "realistic" else 0.10
-        offsets = rng.uniform(0.0, 1.0, (3, CELL_GRID, CELL_GRID, 2))  # drawn last: the rest as before
+        offsets = rng.uniform(0.0, 1.0, (3, CELL_GRID, CELL_GRID, CELL_DEPTH, 2))  # drawn last
         tile_mean = np.array([m[0].reshape(-1, 3).mean(0) for m in mips], np.float64)
         return cls(mips, vol.astype(np.float32), lo, np.array([0.86, 0.58, 0.52]), patch_amp,
                    offsets, tile_mean)
@@ -227,32 +229,36 @@ def _cell_weights(s, w, c):
 
 
 @njit(cache=True, nogil=True)
-def _tile_cells(flat, base0, n0, base1, n1, lf, u, v, k, cell_offsets, mean, out3, weight,
-                tmp, wu, wv, cu, cv):
+def _tile_cells(flat, base0, n0, base1, n1, lf, u, v, w, k, cell_offsets, mean, out3, weight,
+                tmp, wu, wv, ww, cu, cv, cw):
     """Add ``weight`` x the texel at tile units (u, v) of plane ``k``'s tile, between its mip
     levels at rows ``base0`` (size n0) and ``base1`` (n1) in the ratio ``lf``, read through the
-    plane's cell lattice, into ``out3`` (3,): per covering cell, the bilinear lookups at
+    plane's cell lattice at (u, v, w) (w: tile units along the projection axis), into
+    ``out3`` (3,): per covering cell, the bilinear lookups at
     (u, v) + the cell's offset; the cells' values blended as
     mean + sum w_i (T_i - mean) / sqrt(sum w_i^2), which keeps the texture's contrast where
     cells overlap."""
     scale = TILE_MM / CELL_MM
     nu = _cell_weights(u * scale, wu, cu)
     nv = _cell_weights(v * scale, wv, cv)
+    nw = _cell_weights(w * scale, ww, cw)
     m = CELL_GRID - 1
+    md = CELL_DEPTH - 1
     for ch in range(3):
         tmp[ch] = 0.0
     w2 = 0.0
     wsum = 0.0
     for a in range(nu):
         for b in range(nv):
-            wc = wu[a] * wv[b]
-            w2 += wc * wc
-            wsum += wc
-            iu, iv = cu[a] & m, cv[b] & m
-            uu = u + cell_offsets[k, iu, iv, 0]
-            vv = v + cell_offsets[k, iu, iv, 1]
-            _tile_bilinear(flat, base0, n0, uu, vv, tmp, wc * (1.0 - lf))
-            _tile_bilinear(flat, base1, n1, uu, vv, tmp, wc * lf)
+            for d in range(nw):
+                wc = wu[a] * wv[b] * ww[d]
+                w2 += wc * wc
+                wsum += wc
+                iu, iv, iw = cu[a] & m, cv[b] & m, cw[d] & md
+                uu = u + cell_offsets[k, iu, iv, iw, 0]
+                vv = v + cell_offsets[k, iu, iv, iw, 1]
+                _tile_bilinear(flat, base0, n0, uu, vv, tmp, wc * (1.0 - lf))
+                _tile_bilinear(flat, base1, n1, uu, vv, tmp, wc * lf)
     g = 1.0 / np.sqrt(w2)
     for ch in range(3):
         out3[ch] += weight * (mean[k, ch] + g * (tmp[ch] - wsum * mean[k, ch]))
@@ -265,7 +271,7 @@ def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb
 
     p, normal : (n, 3) float64; footprint : (n,) mm; volume : (nx, ny, nz, 3) float32 on the
     VOLUME_STEP_MM grid from ``origin`` (3,); flat, offsets : :meth:`WallTexture._flat`;
-    cell_offsets (3, CELL_GRID, CELL_GRID, 2), tile_mean (3, 3): :class:`WallTexture`.
+    cell_offsets (3, CELL_GRID, CELL_GRID, CELL_DEPTH, 2), tile_mean (3, 3): :class:`WallTexture`.
     """
     nx, ny, nz = volume.shape[0], volume.shape[1], volume.shape[2]
     dims = (nx, ny, nz)
@@ -278,8 +284,8 @@ def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb
     idx = np.empty(3, np.int64)
     frac = np.empty(3)
     tmp = np.empty(3)
-    wu, wv = np.empty(2), np.empty(2)
-    cu, cv = np.empty(2, np.int64), np.empty(2, np.int64)
+    bu, bv, bw = np.empty(2), np.empty(2), np.empty(2)  # cell blend weights
+    cu, cv, cw = np.empty(2, np.int64), np.empty(2, np.int64), np.empty(2, np.int64)
     for i in range(p.shape[0]):
         # coarse volume: trilinear, coordinates clamped to the grid
         for a in range(3):
@@ -328,8 +334,9 @@ def _albedo_kernel(p, normal, footprint, volume, origin, flat, offsets, base_rgb
             wk = w[k] / wsum
             u = pw[PLANE_AXES[k, 0]] / TILE_MM
             v = pw[PLANE_AXES[k, 1]] / TILE_MM
-            _tile_cells(flat, offsets[k, l0], n0, offsets[k, l0 + 1], n1, lf, u, v, k,
-                        cell_offsets, tile_mean, acc, wk, tmp, wu, wv, cu, cv)
+            _tile_cells(flat, offsets[k, l0], n0, offsets[k, l0 + 1], n1, lf, u, v,
+                        pw[k] / TILE_MM, k, cell_offsets, tile_mean, acc, wk, tmp, bu, bv, bw,
+                        cu, cv, cw)
         patch = 1.0 + patch_amp * np.tanh(vol[0])
         for ch in range(3):
             out[i, ch] = min(max(acc[ch] * patch * base_rgb[ch], 0.0), 1.0)
