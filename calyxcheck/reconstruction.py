@@ -97,11 +97,18 @@ DEFAULT_CONF = {
     "retrieval_min_inliers": 30,
     # ... and never between two EM-tracked keyframes whose sensors were further apart than this
     # (mm; None: no limit), as COLMAP's spatial matcher does with GPS. A look-alike place
-    # verifies with >= 30 inliers too: on 6 demo phantoms, 35 such loop pairs (none correct under
+    # verifies with >= 30 inliers too: on 6 demo phantoms, 32 such loop pairs (none correct under
     # the ground truth) joined cameras 16.9-48.6 mm apart and folded a stretch of both videos in
     # 4 of them, while 9563 correct loop pairs joined cameras <= 6.2 mm apart at the 99th
     # percentile and one at 16.3 mm (diagnosis: environment-notes.md, "look-alike places")
     "retrieval_max_prior_distance_mm": 12.0,
+    # ... and kept only where at least `loop_min_support` other such loop pairs join keyframes
+    # within `loop_support_window` mapped keyframes of both of its ends (a loop closure is a
+    # place two passes share, seen from several keyframes of each; a look-alike match is a
+    # single coincidence). On 6 demo phantoms the correct loop pairs had a median of 22-24
+    # supporters and 0.3-1.3 % fewer than 5; the 31 false ones had at most 3
+    "loop_min_support": 5,
+    "loop_support_window": 6,
     "ransac_px": 1.0,               # essential-matrix RANSAC threshold, px
     "mapper": "incremental",        # incremental | global
     # incremental mapper: a frame registers on >= this many PnP inliers / this inlier share.
@@ -454,8 +461,10 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
 
         t = time.perf_counter()
         db_path = out_dir / "database.db"
-        ids, n_verified = _write_database(db_path, keyframes, pairs, camera, frames_root, ftype,
-                                          make_matcher(extractor.conf), conf, workers, priors, loops)
+        ranks = _video_ranks(videos, mapped)
+        ids, n_verified, loop_stats = _write_database(db_path, keyframes, pairs, camera, frames_root,
+                                                      ftype, make_matcher(extractor.conf), conf,
+                                                      workers, priors, loops, videos, ranks)
         timings["matching_s"] += time.perf_counter() - t
 
         t = time.perf_counter()
@@ -511,6 +520,8 @@ def reconstruct(frame_sets: list[FrameSet], camera: Camera, frames_root: Path, o
         "n_keyframes": len(keyframes),
         "n_pairs": len(pairs),
         "n_verified_pairs": n_verified,
+        # loop pairs with enough inliers, and those left out for want of support
+        "loops": loop_stats,
         "n_models": n_models,
         "n_mapped_keyframes": int(mapped.sum()),
         # a strided mapping that did not hold together, before every keyframe was mapped
@@ -569,14 +580,17 @@ def position_priors(keyframes: list[Keyframe], videos: list[str],
 def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[int, int]],
                     camera: Camera, frames_root: Path, ftype: str, matcher, conf: dict,
                     workers: int, priors: dict[str, np.ndarray] | None = None,
-                    loops: set[tuple[int, int]] = frozenset()) -> tuple[dict[str, int], int]:
+                    loops: set[tuple[int, int]] = frozenset(), videos: list[str] | None = None,
+                    ranks: np.ndarray | None = None) -> tuple[dict[str, int], int, dict]:
     """A fresh COLMAP database at ``db_path``: one camera with the calibrated OPENCV
     parameters, one image per keyframe with its keypoints and descriptors, and for each pair
     (indices into ``keyframes``) its matches and, where verified, its two-view geometry.
     ``priors``: keyframe name -> (3,) position prior (mm, Cartesian) with an isotropic
     covariance of ``em_prior_std_mm`` squared. A pair in ``loops`` is verified only with at
-    least ``retrieval_min_inliers`` inliers (the others: ``min_inliers``). Returns (image id per
-    keyframe name, number of verified pairs)."""
+    least ``retrieval_min_inliers`` inliers (the others: ``min_inliers``) and, given ``videos``
+    and ``ranks`` (per keyframe: video id, rank among its video's mapped keyframes), only with
+    the support of :func:`supported_loops`. Returns (image id per keyframe name, number of
+    verified pairs, ``{"n_candidates", "n_unsupported"}`` of the loop pairs)."""
     import pycolmap
 
     db_path.unlink(missing_ok=True)
@@ -606,23 +620,86 @@ def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[
         db.write_descriptors(ids[name], pycolmap.FeatureDescriptors(
             colmap_descriptor_type(ftype), encode_descriptors(f.descriptors, ftype)))
     n_verified = 0
+
+    def write_geometry(i: int, j: int, m: np.ndarray, geometry: tuple) -> None:
+        inl, E, R_rel, t_rel = geometry
+        db.write_two_view_geometry(ids[names[i]], ids[names[j]], pycolmap.TwoViewGeometry(
+            config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
+            cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(R_rel), t_rel),
+            inlier_matches=m[inl].astype(np.uint32)))
+
+    candidates: dict[tuple[int, int], tuple[np.ndarray, tuple]] = {}  # loop pairs, held back
     pair_results = match_pairs([k.features for k in keyframes], pairs, matcher, camera, conf,
                                workers=workers)
     for k, ((i, j), (m, geometry)) in enumerate(zip(pairs, pair_results)):
         if len(m) >= conf["min_matches"]:
-            id1, id2 = ids[names[i]], ids[names[j]]
-            db.write_matches(id1, id2, m.astype(np.uint32))
-            inl, E, R_rel, t_rel = geometry
-            if inl.sum() >= conf["retrieval_min_inliers" if (i, j) in loops else "min_inliers"]:
-                db.write_two_view_geometry(id1, id2, pycolmap.TwoViewGeometry(
-                    config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED, E=E,
-                    cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(R_rel), t_rel),
-                    inlier_matches=m[inl].astype(np.uint32)))
-                n_verified += 1
+            db.write_matches(ids[names[i]], ids[names[j]], m.astype(np.uint32))
+            loop = (i, j) in loops
+            if geometry[0].sum() >= conf["retrieval_min_inliers" if loop else "min_inliers"]:
+                if loop:
+                    candidates[i, j] = (m, geometry)
+                else:
+                    write_geometry(i, j, m, geometry)
+                    n_verified += 1
         if (k + 1) % max(1, len(pairs) // 10) == 0:
-            log.info("matched and verified %d/%d pairs (%d verified)", k + 1, len(pairs), n_verified)
+            log.info("matched and verified %d/%d pairs (%d verified, %d loop pairs to check)",
+                     k + 1, len(pairs), n_verified, len(candidates))
+    keep = (set(candidates) if videos is None or ranks is None else
+            supported_loops(list(candidates), videos, ranks, int(conf["loop_support_window"]),
+                            int(conf["loop_min_support"])))
+    for (i, j), (m, geometry) in candidates.items():
+        if (i, j) in keep:
+            write_geometry(i, j, m, geometry)
+            n_verified += 1
     db.close()
-    return ids, n_verified
+    if len(keep) < len(candidates):
+        log.info("%d of %d loop pairs left out: fewer than %d other loop pairs join the keyframes "
+                 "around both ends (reconstruct.loop_min_support)", len(candidates) - len(keep),
+                 len(candidates), int(conf["loop_min_support"]))
+    return ids, n_verified, {"n_candidates": len(candidates),
+                             "n_unsupported": len(candidates) - len(keep)}
+
+
+def _video_ranks(videos: list[str], mapped: np.ndarray) -> np.ndarray:
+    """(n,) int: each keyframe's rank among the mapped keyframes of its video (unmapped ones:
+    the rank of the next mapped one), keyframes in video order."""
+    ranks = np.zeros(len(videos), np.int64)
+    count: dict[str, int] = {}
+    for k, (v, m) in enumerate(zip(videos, mapped)):
+        ranks[k] = count.get(v, 0)
+        count[v] = ranks[k] + int(bool(m))
+    return ranks
+
+
+def supported_loops(loops: list[tuple[int, int]], videos: list[str], ranks: np.ndarray,
+                    window: int, min_support: int) -> set[tuple[int, int]]:
+    """The loop pairs (i, j) (keyframe indices) that at least ``min_support`` other loop pairs
+    of the list support: a pair (i', j') whose ends lie, in the same videos, within ``window``
+    ranks (``ranks`` (n,): rank among the video's mapped keyframes) of i and j, either way
+    round. Two passes through one place give a band of such pairs; a look-alike match between
+    two places is a lone one."""
+    if min_support <= 0 or not loops:
+        return set(loops)
+    vid = np.asarray(videos)
+    a = np.array([p[0] for p in loops])
+    b = np.array([p[1] for p in loops])
+    # both orientations, grouped by the ordered pair of videos
+    ends = np.concatenate([np.c_[a, b], np.c_[b, a]])
+    owner = np.concatenate([np.arange(len(loops))] * 2)
+    keep: set[tuple[int, int]] = set()
+    groups: dict[tuple[str, str], list[int]] = {}
+    for r, (x, y) in enumerate(ends):
+        groups.setdefault((vid[x], vid[y]), []).append(r)
+    for (va, vb), rows in groups.items():
+        rows = np.asarray(rows)
+        ra, rb = ranks[ends[rows, 0]], ranks[ends[rows, 1]]
+        near = (np.abs(ra[:, None] - ra[None, :]) <= window) & (np.abs(rb[:, None] - rb[None, :]) <= window)
+        own = owner[rows]
+        for q in range(len(rows)):
+            others = np.unique(own[near[q]])
+            if np.count_nonzero(others != own[q]) >= min_support:
+                keep.add(loops[own[q]])
+    return keep
 
 
 def _workers(num_threads: int) -> int:

@@ -20,6 +20,7 @@ from calyxcheck.reconstruction import (
     ReconstructionError,
     collapsed_images,
     make_pairs,
+    supported_loops,
     match_pairs,
     reconstruct,
     recover_collapse,
@@ -192,6 +193,21 @@ def test_retrieval_pairs_stay_within_reach_of_the_position_priors():
     pos[9] = np.nan
     assert (0, 9) in make_pairs(videos, conf, vlad, pos)
     assert (0, 9) in make_pairs(videos, dict(conf, retrieval_max_prior_distance_mm=None), vlad, pos)
+
+
+def test_a_lone_loop_pair_is_left_out_and_a_band_of_them_kept():
+    """Two passes through one place give a band of loop pairs between neighbouring keyframes
+    of both videos; one match between two look-alike places is alone."""
+    videos = ["a"] * 40 + ["b"] * 40
+    ranks = np.r_[np.arange(40), np.arange(40)]
+    band = [(i, 40 + i + d) for i in range(10, 20) for d in (-1, 0, 1)]   # a[10:20] ~ b[10:20]
+    lone = (30, 40 + 2)                                                   # a[30] ~ b[2] only
+    same_video = [(i, 25 + i + d) for i in range(6) for d in (-1, 0, 1)]  # a[0:6] ~ a[24:32]
+    keep = supported_loops(band + [lone] + same_video, videos, ranks, window=3, min_support=5)
+    assert set(band) <= keep and set(same_video) <= keep and lone not in keep
+    # the window is in ranks: spread the band out and it no longer supports itself
+    assert not supported_loops(band, videos, ranks * 10, window=3, min_support=5)
+    assert supported_loops([lone], videos, ranks, window=3, min_support=0) == {lone}
 
 
 def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):

@@ -410,6 +410,21 @@ properties:
         type: [number, "null"]
         exclusiveMinimum: 0
         default: 12.0
+      loop_min_support:
+        description: >-
+          A loop pair (a verified retrieval pair that is not a sequential neighbour) is kept
+          only where at least this many other loop pairs join keyframes within
+          loop_support_window mapped keyframes of both of its ends; a lone match between two
+          look-alike places has none. 0: keep every loop pair.
+        type: integer
+        minimum: 0
+        default: 5
+      loop_support_window:
+        description: >-
+          Reach of that support, in mapped keyframes of the same video on each side of each end.
+        type: integer
+        minimum: 1
+        default: 6
       ransac_px:
         description: Essential-matrix RANSAC threshold (px) of the two-view verification.
         type: number
