@@ -446,13 +446,13 @@ def test_nan_is_rejected(path):
 
 
 @SOME
-@given(st.text(max_size=10).filter(lambda s: s != "sift"))
+@given(st.text(max_size=10).filter(lambda s: s not in ("sift", "aliked")))
 def test_unknown_reconstruct_feature_type_is_rejected(kind):
     assert not _valid(_with(("reconstruct", "features", "type"), kind))
 
 
 @SOME
-@given(st.text(max_size=10).filter(lambda s: s != "sift"))
+@given(st.text(max_size=10).filter(lambda s: s not in ("sift", "aliked")))
 def test_unknown_localize_feature_type_is_rejected(kind):
     assert not _valid(_with(("localize", "features"), {"type": kind}))
 
