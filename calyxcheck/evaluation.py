@@ -194,3 +194,78 @@ def main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike
         summary["correct"] = f"{out['classification']['n_correct']}/{out['classification']['n_calyces']}"
     log.info("%s: %s -> %s", video_id, summary, Path(out_json))
     return out
+
+
+def verified_pair_truth(db_path: str | os.PathLike, gt_poses: dict[str, str | os.PathLike],
+                        wall_ply: str | os.PathLike, camera, tol_mm: float = 2.0) -> list[dict]:
+    """Every verified pair of a reference database against the generator's truth.
+
+    Each inlier match's two keypoints are cast, with the true poses (``gt_poses``: video id ->
+    ground-truth pose parquet, camera-from-CT), into the true wall (``wall_ply``, CT mm); the
+    match is right where the two wall points lie within ``tol_mm``. ``camera``: the
+    :class:`~calyxcheck.camera.Camera` of the database's keypoints (working size). Image names
+    must be ``{video}/images/{frame:06d}.jpg``, as the frames stage writes them.
+
+    Returns one dict per verified pair: ``image1``, ``image2`` (names), ``n_inliers``,
+    ``right_fraction`` (of the inliers that hit the wall both times; NaN where none did),
+    ``offset_mm`` (3,) median wall-point offset, ``camera_distance_mm`` (true centres).
+    The database is read from a copy (pycolmap's ``Database.open`` writes to its file).
+    """
+    import shutil
+    import tempfile
+
+    import cv2
+    import pycolmap
+    import trimesh
+
+    wall = trimesh.load(wall_ply, process=False)
+    rays = trimesh.ray.ray_pyembree.RayMeshIntersector(wall)
+    truth = {}
+    for video, path in gt_poses.items():
+        t = pq.read_table(path).to_pydict()
+        R, tt = qt_to_pose(np.array([t[c] for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")]).T)
+        for f, Ri, ti in zip(t["frame"], R, tt):
+            truth[video, int(f)] = (Ri, ti)
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / "database.db"
+        shutil.copy(db_path, copy)
+        db = pycolmap.Database.open(str(copy))
+        try:
+            names = {im.image_id: im.name for im in db.read_all_images()}
+            cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+            def wall_points(iid: int) -> tuple[np.ndarray, np.ndarray]:
+                if iid not in cache:
+                    name = Path(names[iid])
+                    R, t = truth[name.parts[0], int(name.stem)]
+                    kp = db.read_keypoints(iid)[:, :2].astype(np.float64) - 0.5  # COLMAP -> OpenCV
+                    und = cv2.undistortPoints(kp.reshape(-1, 1, 2), camera.K,
+                                              np.asarray(camera.dist)).reshape(-1, 2)
+                    d = np.c_[und, np.ones(len(und))] @ R          # R^T d: CT directions
+                    d /= np.linalg.norm(d, axis=1, keepdims=True)
+                    c = camera_center(R[None], t[None])[0]
+                    loc, ray, _ = rays.intersects_location(np.repeat(c[None], len(d), 0), d,
+                                                           multiple_hits=False)
+                    p = np.full((len(d), 3), np.nan)
+                    p[ray] = loc
+                    cache[iid] = (p, c)
+                return cache[iid]
+
+            rows = []
+            pair_ids, geometries = db.read_two_view_geometries()
+            for pair, g in zip(pair_ids, geometries):
+                m = np.asarray(g.inlier_matches)
+                if len(m) == 0:
+                    continue
+                i1, i2 = pair if not isinstance(pair, (int, np.integer)) else pycolmap.pair_id_to_image_pair(pair)
+                (p1, c1), (p2, c2) = wall_points(i1), wall_points(i2)
+                off = p2[m[:, 1]] - p1[m[:, 0]]
+                hit = np.isfinite(off).all(axis=1)
+                rows.append({"image1": names[i1], "image2": names[i2], "n_inliers": len(m),
+                             "right_fraction": float(np.mean(np.linalg.norm(off[hit], axis=1) < tol_mm))
+                             if hit.any() else float("nan"),
+                             "offset_mm": np.median(off[hit], axis=0).tolist() if hit.any() else [np.nan] * 3,
+                             "camera_distance_mm": float(np.linalg.norm(c2 - c1))})
+            return rows
+        finally:
+            db.close()
