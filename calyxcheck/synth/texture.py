@@ -147,8 +147,9 @@ class WallTexture:
         The volume is interpolated trilinearly (clamped at its border), the two strongest of
         the three triplanar projections (weights |n|^4; the third carries < 10 % almost
         everywhere) are looked up bilinearly in the periodic tiles at the two mip levels around
-        the pixel's footprint, each through its plane's cell lattice (one to four cells near a
-        border, blended so as to keep the texture's variance), and blended. One compiled pass per point (:func:`_albedo_kernel`):
+        the pixel's footprint, each through its plane's cell lattice (one cell inside a cell,
+        up to eight at a corner, blended so as to keep the texture's variance), and blended.
+        One compiled pass per point (:func:`_albedo_kernel`):
         the same arithmetic in NumPy was half of the renderer's time.
 
         Parameters
