@@ -270,6 +270,25 @@ def test_config_schema_defaults():
             validate({**config, **bad}, str(SCHEMAS / "config.schema.yaml"))
 
 
+@pytest.mark.parametrize("block, module, code_only", [
+    ("reconstruct", "reconstruction", {"num_threads"}),   # the rule's threads
+    ("localize", "localization", set()),
+    ("visibility", "visibility", set()),
+    ("visitation", "visitation", set()),
+])
+def test_schema_defaults_are_the_stages_defaults(block, module, code_only):
+    """Both ways: every setting of the stage's DEFAULT_CONF can be set from the config, and the
+    schema's default for it is the stage's. (register: open, 19 of its settings are code-only.)"""
+    import importlib
+
+    defaults = importlib.import_module(f"calyxcheck.{module}").DEFAULT_CONF
+    schema = yaml.safe_load((SCHEMAS / "config.schema.yaml").read_text())["properties"][block]["properties"]
+    assert set(defaults) - code_only == set(schema), (set(defaults) ^ set(schema)) - code_only
+    for key, sub in schema.items():
+        if "default" in sub and not isinstance(defaults[key], dict):
+            assert sub["default"] == defaults[key], (key, sub["default"], defaults[key])
+
+
 def test_every_schema_property_is_described():
     def walk(node, where):
         if isinstance(node, dict):
