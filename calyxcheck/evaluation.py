@@ -214,7 +214,6 @@ def verified_pair_truth(db_path: str | os.PathLike, gt_poses: dict[str, str | os
     import shutil
     import tempfile
 
-    import cv2
     import pycolmap
     import trimesh
 
@@ -239,10 +238,7 @@ def verified_pair_truth(db_path: str | os.PathLike, gt_poses: dict[str, str | os
                     name = Path(names[iid])
                     R, t = truth[name.parts[0], int(name.stem)]
                     kp = db.read_keypoints(iid)[:, :2].astype(np.float64) - 0.5  # COLMAP -> OpenCV
-                    und = cv2.undistortPoints(kp.reshape(-1, 1, 2), camera.K,
-                                              np.asarray(camera.dist)).reshape(-1, 2)
-                    d = np.c_[und, np.ones(len(und))] @ R          # R^T d: CT directions
-                    d /= np.linalg.norm(d, axis=1, keepdims=True)
+                    d = camera.rays_from_pixels(kp) @ R            # R^T d: CT directions
                     c = camera_center(R[None], t[None])[0]
                     loc, ray, _ = rays.intersects_location(np.repeat(c[None], len(d), 0), d,
                                                            multiple_hits=False)
