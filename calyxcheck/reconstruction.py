@@ -579,17 +579,17 @@ def position_priors(keyframes: list[Keyframe], videos: list[str],
 
 def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[int, int]],
                     camera: Camera, frames_root: Path, ftype: str, matcher, conf: dict,
-                    workers: int, priors: dict[str, np.ndarray] | None = None,
-                    loops: set[tuple[int, int]] = frozenset(), videos: list[str] | None = None,
-                    ranks: np.ndarray | None = None) -> tuple[dict[str, int], int, dict]:
+                    workers: int, priors: dict[str, np.ndarray] | None,
+                    loops: set[tuple[int, int]], videos: list[str],
+                    ranks: np.ndarray) -> tuple[dict[str, int], int, dict]:
     """A fresh COLMAP database at ``db_path``: one camera with the calibrated OPENCV
     parameters, one image per keyframe with its keypoints and descriptors, and for each pair
     (indices into ``keyframes``) its matches and, where verified, its two-view geometry.
     ``priors``: keyframe name -> (3,) position prior (mm, Cartesian) with an isotropic
     covariance of ``em_prior_std_mm`` squared. A pair in ``loops`` is verified only with at
-    least ``retrieval_min_inliers`` inliers (the others: ``min_inliers``) and, given ``videos``
-    and ``ranks`` (per keyframe: video id, rank among its video's mapped keyframes), only with
-    the support of :func:`supported_loops`. Returns (image id per keyframe name, number of
+    least ``retrieval_min_inliers`` inliers (the others: ``min_inliers``) and only with the
+    support of :func:`supported_loops` (``videos``, ``ranks``: per keyframe, its video id and
+    its rank among its video's mapped keyframes). Returns (image id per keyframe name, number of
     verified pairs, ``{"n_candidates", "n_unsupported"}`` of the loop pairs)."""
     import pycolmap
 
@@ -644,9 +644,8 @@ def _write_database(db_path: Path, keyframes: list[Keyframe], pairs: list[tuple[
         if (k + 1) % max(1, len(pairs) // 10) == 0:
             log.info("matched and verified %d/%d pairs (%d verified, %d loop pairs to check)",
                      k + 1, len(pairs), n_verified, len(candidates))
-    keep = (set(candidates) if videos is None or ranks is None else
-            supported_loops(list(candidates), videos, ranks, int(conf["loop_support_window"]),
-                            int(conf["loop_min_support"])))
+    keep = supported_loops(list(candidates), videos, ranks, int(conf["loop_support_window"]),
+                           int(conf["loop_min_support"]))
     for (i, j), (m, geometry) in candidates.items():
         if (i, j) in keep:
             write_geometry(i, j, m, geometry)
