@@ -271,7 +271,7 @@ def make_matcher(conf: dict | None):
 def verify_pair(kp1: np.ndarray, kp2: np.ndarray, matches: np.ndarray, camera,
                 threshold_px: float = 1.0, confidence: float = 0.999,
                 normalized: tuple[np.ndarray, np.ndarray] | None = None, pose: bool = True,
-                method: int = cv2.USAC_MAGSAC):
+                method: int = cv2.USAC_MAGSAC, max_iters: int = 1000):
     """Essential-matrix RANSAC (OpenCV USAC-MAGSAC) of one image pair of the same camera.
 
     kp1, kp2 : (n, 2), (m, 2) pixel keypoints; matches : (k, 2) indices; camera : the
@@ -281,7 +281,8 @@ def verify_pair(kp1: np.ndarray, kp2: np.ndarray, matches: np.ndarray, camera,
     ``normalized``, optional: :func:`normalized_keypoints` of ``kp1`` and ``kp2``, for callers
     that verify one image against many (the undistortion is then done once per image).
     ``pose=False`` skips ``recoverPose`` (R and t are then identity and zero) for callers that
-    only need the inliers; ``method`` is the OpenCV robust estimator.
+    only need the inliers; ``method`` is the OpenCV robust estimator, run for at most
+    ``max_iters`` iterations (OpenCV's default 1000).
     """
     k = len(matches)
     none = (np.zeros(k, bool), None, np.eye(3), np.zeros(3))
@@ -293,7 +294,7 @@ def verify_pair(kp1: np.ndarray, kp2: np.ndarray, matches: np.ndarray, camera,
     else:
         n1, n2 = normalized[0][matches[:, 0]], normalized[1][matches[:, 1]]
     thr = threshold_px / float(np.sqrt(camera.fx * camera.fy))
-    E, inl = cv2.findEssentialMat(n1, n2, np.eye(3), method, confidence, thr)
+    E, inl = cv2.findEssentialMat(n1, n2, np.eye(3), method, confidence, thr, int(max_iters))
     if E is None or inl is None or E.shape != (3, 3):
         return none
     inl = inl.ravel().astype(bool)

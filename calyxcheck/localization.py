@@ -113,12 +113,13 @@ DEFAULT_CONF = {
     # reference must have been built with the same one (keyframes.parquet global_descriptor)
     "netvlad_checkpoint": None,
     "netvlad_resize_px": None,   # NetVLAD input: longer image side resized to this; None: native
-    "max_survivors": 3,          # stop matching once this many candidates survived (0: all)
+    "max_survivors": 2,          # stop matching once this many candidates survived (0: all)
     "triangulated_only": True,   # match only the reference keypoints that have a 3D point
     "min_inliers": 15,           # essential-matrix inliers for a candidate to survive
     "min_inlier_ratio": 0.25,    # ... and inliers / matches
     "ransac_px": 1.0,            # essential-matrix RANSAC threshold, px (undistorted)
     "essential_method": "fast",  # OpenCV robust estimator of that filter (_ESSENTIAL_METHODS)
+    "essential_max_iters": 300,  # ... and its iteration cap
     "pnp_max_error_px": 4.0,     # PnP RANSAC reprojection threshold, px at 256 px image width
     "min_pnp_inliers": 20,       # PnP inliers to accept a pose
     # ... and inliers / 2D-3D correspondences. Off: the 4 gross poses of tiny seed 0 (0.65-0.69)
@@ -134,6 +135,16 @@ DEFAULT_CONF = {
     "island_jump_mm": 10.0,
     "island_min_poses": 4,
     "max_gap_s": 0.5,            # main(): bridge gaps shorter than this (0: no bridging)
+    # tracking between full localizations (_Localizer.track): up to track_frames frames after
+    # one localized by steps 1-4 are localized by following its PnP inliers with pyramidal
+    # Lucas-Kanade optical flow and PnP on them (0: steps 1-4 on every frame). A point is kept
+    # when the flow back lands within track_max_fb_px of where it started; a tracked pose needs
+    # min_pnp_inliers inliers that are at least track_min_inlier_ratio of the points carried
+    # over, else the frame goes through steps 1-4 as any other
+    "track_frames": 2,
+    "track_max_points": 80,      # at most this many of the inliers are followed (the flow's cost)
+    "track_max_fb_px": 0.5,
+    "track_min_inlier_ratio": 0.5,
     "seed": 0,                   # vocabulary sampling, k-means and PnP RANSAC
 }
 
@@ -607,10 +618,26 @@ def reject_islands(table: pa.Table, jump_mm: float = 10.0, min_poses: int = 4) -
 # ---------------------------------------------------------------------- per frame
 @dataclass
 class _FrameResult:
+    """One frame's pose (camera-from-CT R (3, 3), t (3,) mm) or the reason it has none, with
+    the PnP inliers behind it: ``points`` (n, 2) float32 pixels (OpenCV convention) and their
+    3D point ids ``point_ids`` (n,), which :meth:`_Localizer.track` follows into the next frame."""
+
     reason: str | None
     R: np.ndarray | None = None
     t: np.ndarray | None = None
     n_inliers: int = 0
+    points: np.ndarray | None = None
+    point_ids: np.ndarray | None = None
+
+
+@dataclass
+class _Track:
+    """What tracking carries from one frame to the next: the (h, w) uint8 frame, its PnP
+    inliers' pixels (n, 2) float32 and their 3D point ids (n,)."""
+
+    grey: np.ndarray
+    points: np.ndarray
+    point_ids: np.ndarray
 
 
 @dataclass
@@ -648,8 +675,14 @@ class _Localizer:
         # first a candidate (the undistortion is fixed-point iteration, ~1.5 ms per call)
         self._ref_normalized: dict[int, np.ndarray] = {}
         self.netvlad = self._netvlad(index, conf)
-        self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s"), 0.0)
+        self.timings = dict.fromkeys(("features_s", "retrieval_s", "matching_s", "pnp_s",
+                                      "tracking_s"), 0.0)
         self.n_candidates = self.n_survivors = self.n_retrievals = 0
+        self.n_tracked = self.n_track_lost = 0
+        self._flow_win = (21, 21)
+        self._flow_levels = 3
+        # the feature mask, where tracked points must stay (None: the whole image)
+        self._inside_mask = None if self.mask is None else self.mask > 0
 
     def _netvlad(self, index: ReferenceIndex, conf: dict):
         """The NetVLAD network of ``conf['netvlad_checkpoint']`` (None: VLAD), checked against
@@ -761,7 +794,8 @@ class _Localizer:
             inl, _, _, _ = verify_pair(q.keypoints, index.keypoints[i], m, self.camera,
                                        float(conf["ransac_px"]),
                                        normalized=(q_norm, self._ref_normalized[i]),
-                                       pose=False, method=_ESSENTIAL_METHODS[conf["essential_method"]])
+                                       pose=False, method=_ESSENTIAL_METHODS[conf["essential_method"]],
+                                       max_iters=int(conf["essential_max_iters"]))
             n_inl = int(inl.sum())
             if n_inl < conf["min_inliers"] or n_inl < conf["min_inlier_ratio"] * len(m):
                 continue
@@ -797,12 +831,147 @@ class _Localizer:
         n = int(res["num_inliers"])
         if n < conf["min_pnp_inliers"] or n < conf["min_pnp_inlier_ratio"] * len(qi):
             return _FrameResult("too_few_inliers", n_inliers=n)
-        pose = res["cam_from_world"]
-        R = np.asarray(pose.rotation.matrix(), np.float64)
-        t = np.asarray(pose.translation, np.float64).reshape(3)
-        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        R, t = _pose(res)
+        if R is None:
             return _FrameResult("pnp_failed")
-        return _FrameResult(None, R, t, n)
+        keep = np.asarray(res["inlier_mask"], bool).reshape(-1)
+        return _FrameResult(None, R, t, n, q.keypoints[qi][keep], pid[keep])
+
+    # ------------------------------------------------------------------ tracking
+    def flow_image(self, grey: np.ndarray) -> np.ndarray:
+        """The (h, w) uint8 frame as optical flow sees it (:func:`contrast_normalized`, over
+        4 px at 256 px width): the tip light brightens the wall as the scope comes closer,
+        which raw Lucas-Kanade takes for motion (on a demo reference video, 41 % of the tracks
+        held on raw frames, 71 % after CLAHE, 83 % normalized)."""
+        return contrast_normalized(grey, 4.0 * self.camera.width / 256.0)
+
+    def start_track(self, res: _FrameResult, grey: np.ndarray) -> _Track | None:
+        """The track to follow from an accepted frame, (h, w) uint8 ``grey`` (None when it
+        has too few inliers)."""
+        if res.points is None or len(res.points) < self.conf["min_pnp_inliers"]:
+            return None
+        keep = _spread(len(res.points), int(self.conf["track_max_points"]))
+        return _Track(self.flow_image(grey), np.ascontiguousarray(res.points[keep], np.float32),
+                      res.point_ids[keep])
+
+    def track(self, track: _Track, grey: np.ndarray,
+              predicted: tuple[np.ndarray, np.ndarray] | None = None,
+              ) -> tuple[_FrameResult | None, _Track | None]:
+        """Localize a frame, (h, w) uint8 ``grey``, by following ``track``'s points into it.
+
+        ``predicted``: the frame's camera-from-CT pose (R (3, 3), t (3,) mm) predicted by
+        :func:`predict_pose`; the flow then starts where it projects the points (a point it
+        does not project into the image starts where it was). Each point is followed by
+        pyramidal Lucas-Kanade flow and back; it is kept when the
+        flow succeeded both ways, lands inside the feature mask, and the backward flow ends
+        within ``track_max_fb_px`` of the start. PnP as in step 4 (same threshold, camera
+        fixed) on the kept points and their 3D points gives the pose, accepted with
+        ``min_pnp_inliers`` inliers that are ``min_pnp_inlier_ratio`` of the kept points and
+        ``track_min_inlier_ratio`` of the points carried over. Returns (result, track for the next frame), or (None, None) when the track is
+        lost: the frame then needs steps 1-4.
+        """
+        conf = self.conf
+        t0 = time.perf_counter()
+        try:
+            grey = self.flow_image(grey)
+            p0 = track.points.reshape(-1, 1, 2)
+            guess = p0.copy()
+            if predicted is not None:
+                R, t = predicted
+                uv = self.camera.project(self.index.points(track.point_ids) @ R.T + t)
+                ok = _inside_image(uv, None, self.camera.width, self.camera.height)
+                guess[ok, 0] = uv[ok]
+            flow = dict(winSize=self._flow_win, maxLevel=self._flow_levels,
+                        flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            p1, st1, _ = cv2.calcOpticalFlowPyrLK(track.grey, grey, p0, guess.copy(), **flow)
+            pb, st2, _ = cv2.calcOpticalFlowPyrLK(grey, track.grey, p1, p0.copy(), **flow)
+            p1, pb = p1.reshape(-1, 2), pb.reshape(-1, 2)
+            ok = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & \
+                (np.linalg.norm(pb - track.points, axis=1) <= conf["track_max_fb_px"])
+            ok &= _inside_image(p1, self._inside_mask, self.camera.width, self.camera.height)
+            n_need = max(int(conf["min_pnp_inliers"]), 4)
+            res = None
+            if ok.sum() >= n_need:
+                pts, pid = p1[ok], track.point_ids[ok]
+                try:
+                    res = self.pycolmap.estimate_and_refine_absolute_pose(
+                        pts.astype(np.float64) + 0.5, self.index.points(pid), self.pnp_camera,
+                        self.est_options, self.ref_options)
+                except (RuntimeError, ValueError) as e:
+                    log.debug("tracked PnP raised %s", e)
+            if res is not None:
+                n = int(res["num_inliers"])
+                R, t = _pose(res)
+                if R is not None and n >= n_need and n >= conf["min_pnp_inlier_ratio"] * len(pts) \
+                        and n >= conf["track_min_inlier_ratio"] * len(track.points):
+                    keep = np.asarray(res["inlier_mask"], bool).reshape(-1)
+                    self.n_tracked += 1
+                    out = _FrameResult(None, R, t, n, pts[keep], pid[keep])
+                    return out, _Track(grey, np.ascontiguousarray(pts[keep]), pid[keep])
+            self.n_track_lost += 1
+            return None, None
+        finally:
+            self.timings["tracking_s"] += time.perf_counter() - t0
+
+
+def _spread(n: int, k: int) -> np.ndarray:
+    """Indices of ``k`` of ``n`` items evenly spaced through them (all when ``n <= k``)."""
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, k)).astype(np.int64))
+
+
+def contrast_normalized(grey: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(h, w) uint8 -> (h, w) uint8 with the local mean and contrast over a Gaussian of
+    ``sigma_px`` taken out: ``128 + 40 (g - mean) / (std + 2)``, clipped."""
+    f = grey.astype(np.float32)
+    mean = cv2.GaussianBlur(f, (0, 0), sigma_px)
+    dev = f - mean
+    std = np.sqrt(cv2.GaussianBlur(dev * dev, (0, 0), sigma_px))
+    return np.clip(128.0 + 40.0 * dev / (std + 2.0), 0, 255).astype(np.uint8)
+
+
+def predict_pose(history: list[tuple[float, np.ndarray, np.ndarray]], t_s: float,
+                 max_dt_s: float = 0.5) -> tuple[np.ndarray, np.ndarray] | None:
+    """The camera-from-CT pose (R (3, 3), t (3,) mm) at ``t_s`` seconds by constant velocity
+    from the last two accepted poses ``history`` = [(t_s, R, t), ...] (oldest first): the
+    rotation continues at the same angular rate and the camera centre at the same speed. The
+    last pose alone when there is one, or the two are more than ``max_dt_s`` apart or
+    ``t_s`` is more than ``max_dt_s`` after the last; None without history."""
+    if not history:
+        return None
+    t1, R1, tr1 = history[-1]
+    if len(history) < 2 or not 0 < t1 - history[-2][0] <= max_dt_s or not 0 < t_s - t1 <= max_dt_s:
+        return R1, tr1
+    t0, R0, tr0 = history[-2]
+    s = (t_s - t1) / (t1 - t0)
+    rel = Rotation.from_matrix(R1 @ R0.T).as_rotvec()      # in the camera frame
+    R = Rotation.from_rotvec(s * rel).as_matrix() @ R1
+    c0, c1 = camera_center(R0, tr0), camera_center(R1, tr1)
+    c = c1 + s * (c1 - c0)
+    return R, -R @ c
+
+
+def _pose(res: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(R (3, 3), t (3,)) of a pycolmap absolute-pose result, (None, None) when not finite."""
+    pose = res["cam_from_world"]
+    R = np.asarray(pose.rotation.matrix(), np.float64)
+    t = np.asarray(pose.translation, np.float64).reshape(3)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None, None
+    return R, t
+
+
+def _inside_image(xy: np.ndarray, mask: np.ndarray | None, width: int, height: int) -> np.ndarray:
+    """(n, 2) pixels -> (n,) bool: inside the image and, with a (h, w) bool ``mask``, on it."""
+    xy = np.asarray(xy, np.float64)
+    finite = np.all(np.isfinite(xy), axis=1)
+    u = np.where(finite, np.round(xy[:, 0]), -1).astype(np.int64)
+    v = np.where(finite, np.round(xy[:, 1]), -1).astype(np.int64)
+    ok = finite & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    if mask is not None:
+        ok[ok] = mask[v[ok], u[ok]]
+    return ok
 
 
 def _dedupe(q_idx: np.ndarray, p_ids: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -853,9 +1022,10 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     n_frames : int, optional
         Number of frames, for progress logging (taken from ``len(frames)`` when it has one).
     workers : int
-        2 or more: the local features of the next frames are extracted by this many threads
-        while this one matches; the poses are the same either way, since extraction depends
-        on the frame alone.
+        2 or more: the local features of the next frames that step 1 is scheduled for are
+        extracted by this many threads while this one matches and tracks; the poses are the
+        same either way, since extraction depends on the frame alone and the schedule on its
+        position.
 
     Returns
     -------
@@ -878,17 +1048,42 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     t_start = time.perf_counter()
     every = max(1, (n_frames or 1000) // 10)
     k = 0
-    # the features of the next frames are extracted by the workers while this thread matches
-    stream = ordered_map(lambda item: None if item[2] is None else loc.extract(np.asarray(item[2])),
-                         frames, workers, depth=6, name="localize-features") if workers >= 2 else \
-        ((item, None) for item in frames)
+    # every (track_frames + 1)-th frame goes through steps 1-4; the frames between are tracked
+    # from the last accepted pose, and only those whose track is lost need steps 1-4 too. The
+    # schedule depends on the frame's position alone, so the poses do not depend on `workers`
+    cadence = int(conf["track_frames"]) + 1
+
+    def scheduled(position: int) -> bool:
+        return position % cadence == 0
+
+    def _grey(image) -> np.ndarray:
+        image = np.asarray(image)
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+    # the features of the next scheduled frames are extracted by the workers while this thread
+    # matches and tracks
+    def extract_ahead(item):
+        position, (_, _, grey) = item
+        return None if grey is None or not scheduled(position) else loc.extract(_grey(grey))
+
+    stream = ordered_map(extract_ahead, enumerate(frames), workers, depth=6,
+                         name="localize-features") if workers >= 2 else \
+        ((item, None) for item in enumerate(frames))
+    track: _Track | None = None
+    history: list[tuple[float, np.ndarray, np.ndarray]] = []   # the last two accepted poses
     # BLAS on one thread: the parallelism is the frame pipeline's (calyxcheck.threads)
     with own_threads_only(opencv=False):
-        for k, ((frame, t_s, grey), extracted) in enumerate(stream, start=1):
+        for k, ((position, (frame, t_s, grey)), extracted) in enumerate(stream, start=1):
             if grey is None:
                 res = _FrameResult("blurred")
             else:
-                res = loc(extracted if extracted is not None else np.asarray(grey), last_c)
+                grey = _grey(grey)
+                res = None
+                if cadence > 1 and track is not None and not scheduled(position):
+                    res, track = loc.track(track, grey, predict_pose(history, float(t_s)))
+                if res is None:
+                    res = loc(extracted if extracted is not None else grey, last_c)
+                    track = None
             if res.reason is None:
                 c = camera_center(res.R, res.t)
                 if outside_mesh(c, inside)[0]:
@@ -897,6 +1092,13 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
                     res.reason = "too_fast"
                 else:
                     last_c, last_t = c, float(t_s)
+                    history = [*history[-1:], (float(t_s), res.R, res.t)]
+            if cadence > 1:
+                # a rejected pose is not followed; a tracked one continues its own track
+                if res.reason is not None:
+                    track = None
+                elif track is None:
+                    track = loc.start_track(res, grey)
             rows["frame"].append(int(frame))
             rows["t_s"].append(float(t_s))
             rows["localized"].append(res.reason is None)
@@ -920,6 +1122,8 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
         "n_candidates_mean": round(loc.n_candidates / max(k, 1), 2),
         "n_surviving_candidates_mean": round(loc.n_survivors / max(k, 1), 2),
         "retrieval_share": round(loc.n_retrievals / max(k, 1), 3),  # frames that needed step 2
+        "tracked_share": round(loc.n_tracked / max(k, 1), 3),       # frames localized by tracking
+        "n_tracks_lost": loc.n_track_lost,
         "n_reference_images": len(index),
         "reference": index.source,
         "conf": conf,

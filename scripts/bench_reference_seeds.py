@@ -56,14 +56,17 @@ def stage1_time(results: Path, phantom: str) -> dict:
             "mapping_seeds": rec.get("mapping", {}).get("seeds", [])}
 
 
-def run_seed(out: Path, seed: int, preset: str, cores: int, trainees: int | None = None) -> list[dict]:
+def run_seed(out: Path, seed: int, preset: str, cores: int, trainees: int | None = None,
+             phantoms: int | None = None) -> list[dict]:
     """Stage 1 of one synthetic cohort; one dict per phantom (its accuracy.json + timing).
     ``trainees``: trainee videos per phantom (None: the preset's; stage 1 needs none, and the
-    phantoms and reference videos are the same whatever the count)."""
+    phantoms and reference videos are the same whatever the count); ``phantoms``: phantoms per
+    cohort (None: the preset's)."""
     root = out / f"seed-{seed}"
     data, results = root / "data", root / "results"
     if not (data / "config.yaml").is_file():
         extra = [] if trainees is None else ["--trainees", str(trainees)]
+        extra += [] if phantoms is None else ["--phantoms", str(phantoms)]
         subprocess.run([str(BIN / "calyxcheck"), "synth", "--preset", preset, "--seed", str(seed),
                         "--out", str(data), "--results", str(results), *extra], check=True)
     t0 = time.perf_counter()
@@ -93,6 +96,8 @@ def main() -> int:
     ap.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 1,4,7")
     ap.add_argument("--preset", default="demo", choices=["tiny", "demo", "paper"])
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--phantoms", type=int, default=None,
+                    help="phantoms per cohort (default: the preset's)")
     ap.add_argument("--trainees", type=int, default=None,
                     help="trainee videos per phantom in a new cohort (default: the preset's); "
                          "0 renders no trainee video, which stage 1 does not read (demo seed 5: "
@@ -108,7 +113,7 @@ def main() -> int:
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
           f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'min/2000':>8}  result")
     for seed in _seeds(args.seeds):
-        for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees):
+        for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees, args.phantoms):
             rows.append(r)
             if "error" in r:
                 print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} {'':>8} {'':>8} "

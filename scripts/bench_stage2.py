@@ -81,7 +81,9 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     h, w = raw_mask.shape
     camera = working_camera(Camera.load(intrinsics),
                             frames_metadata(results / "frames" / video / "frames.parquet"),
-                            str(intrinsics), size=(w, h))
+                            str(intrinsics))
+    if (camera.width, camera.height) != (w, h):      # --width: the frames were upscaled
+        camera = camera.scaled(w, h)
     erode = np.ones((9, 9), np.uint8)  # reconstruction.feature_mask's 4 px erosion
     feat_mask = cv2.erode((raw_mask > 127).astype(np.uint8) * 255, erode)
 
@@ -100,7 +102,8 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
            "localize_ms": 1000 * (t1 - t0) / n, "visibility_ms": 1000 * (t2 - t1) / n,
            "visitation_ms": 1000 * (t3 - t2) / n,
            **{f"{k[:-2]}_ms": 1000 * meta["timings_s"][k] / n
-              for k in ("features_s", "retrieval_s", "matching_s", "pnp_s")},
+              for k in ("features_s", "retrieval_s", "matching_s", "pnp_s", "tracking_s")},
+           "tracked": float(meta.get("tracked_share", 0.0)),
            "localized": float(np.mean(poses["localized"].to_numpy()))}
     if gt_dir is not None and (gt_dir / "poses" / f"{video}.parquet").is_file():
         gt_path = gt_dir / "poses" / f"{video}.parquet"
@@ -163,7 +166,7 @@ def main(argv=None) -> int:
                   "localize", file=sys.stderr)
 
     keys = ("features_ms", "localize_ms", "visibility_ms", "visitation_ms")
-    parts = ("features_ms", "retrieval_ms", "matching_ms", "pnp_ms")
+    parts = ("features_ms", "retrieval_ms", "matching_ms", "pnp_ms", "tracking_ms")
     print(f"threads {args.threads}, width {args.width or 'native'}, {args.repeat} repeat(s), medians")
     print(f"{'video':<22}{'px':>5}{'frames':>7}{'feat ms':>8}{'loc ms':>8}{'vis ms':>8}{'vst ms':>8}"
           f"{'s/1000':>8}{'fps':>7}{'loc %':>7}{'err mean':>9}{'median':>8}{'p90':>7}{'max':>7}{'>10mm':>6}")
@@ -199,6 +202,8 @@ def main(argv=None) -> int:
     pooled = {k: sum(statistics.median(x[k] for x in rows[v]) * rows[v][0]["frames"] for v in videos)
               / max(tot_frames, 1) for k in parts}
     print("  ".join(f"{k[:-3]} {pooled[k]:.1f}" for k in parts))
+    tracked = sum(rows[v][0]["tracked"] * rows[v][0]["frames"] for v in videos) / max(tot_frames, 1)
+    print(f"frames localized by tracking (localize.track_frames): {100 * tracked:.1f} %")
     return 0
 
 

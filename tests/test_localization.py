@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from scipy.spatial.transform import Rotation
 
 from calyxcheck.camera import Camera, camera_center, pose_to_qt, qt_to_pose
 from calyxcheck.features import descriptors_to_uint8, make_extractor, match
@@ -32,6 +33,8 @@ from calyxcheck.localization import (
     localize_video,
     main,
     outside_mesh,
+    contrast_normalized,
+    predict_pose,
     reject_islands,
     speed_limit_mm,
     too_fast,
@@ -560,8 +563,11 @@ def test_pnp_inlier_ratio_gate_rejects_and_accepts(world, index, reference):
     _, mask = reference
     frames = [(i, i / FPS, cv2.cvtColor(_render(scene, expert, i, 1000), cv2.COLOR_BGR2GRAY))
               for i in QUERY_FRAMES[:12]]
-    strict = localize_video(index, frames, CAM, mask, {"min_pnp_inlier_ratio": 1.0}, inside=ph.inside)
-    loose = localize_video(index, frames, CAM, mask, {"min_pnp_inlier_ratio": 0.0}, inside=ph.inside)
+    # steps 1-4 on every frame: the gate is step 4's (a tracked frame has its own ratio gate)
+    strict = localize_video(index, frames, CAM, mask, {"min_pnp_inlier_ratio": 1.0, "track_frames": 0},
+                            inside=ph.inside)
+    loose = localize_video(index, frames, CAM, mask, {"min_pnp_inlier_ratio": 0.0, "track_frames": 0},
+                           inside=ph.inside)
     assert loose["localized"].to_numpy().mean() >= 0.9
     s = strict.to_pandas()
     assert s["localized"].mean() <= 0.5 * loose["localized"].to_numpy().mean(), s[["frame", "reason", "n_inliers"]]
@@ -569,3 +575,62 @@ def test_pnp_inlier_ratio_gate_rejects_and_accepts(world, index, reference):
     assert len(rejected) and (rejected["reason"] == "too_few_inliers").all()
     # the count the gate saw is kept, as for the min_pnp_inliers gate
     assert (rejected["n_inliers"] >= 20).all()
+
+
+# ---------------------------------------------------------------------- tracking
+def test_tracked_frames_are_as_accurate_as_fully_localized_ones(world, index, reference, query_run):
+    """With the default ``track_frames`` most frames between two fully localized ones are
+    tracked, and their poses are held to the same tolerances against the ground truth as the
+    frames that went through steps 1-4; with tracking off every frame is localized in full."""
+    ph, scene, _, expert = world
+    _, mask = reference
+    frames = [(i, i / FPS, cv2.cvtColor(_render(scene, expert, i, 1000), cv2.COLOR_BGR2GRAY))
+              for i in QUERY_FRAMES]
+    tracked = localize_video(index, frames, CAM, mask, {}, inside=ph.inside)
+    full = localize_video(index, frames, CAM, mask, {"track_frames": 0}, inside=ph.inside)
+    meta = {name: json.loads(t.schema.metadata[b"localization"]) for name, t in
+            (("tracked", tracked), ("full", full))}
+    # cadence 3: at most 2 of 3 frames can be tracked
+    assert 0.4 <= meta["tracked"]["tracked_share"] <= 2 / 3 + 1e-9, meta["tracked"]
+    assert meta["full"]["tracked_share"] == 0
+    assert meta["tracked"]["timings_s"]["features_s"] < 0.8 * meta["full"]["timings_s"]["features_s"]
+    for table in (tracked, full):
+        ok, R, t = _poses(table)
+        assert ok.mean() >= MIN_LOCALIZED, table.select(["frame", "reason", "n_inliers"]).to_pylist()
+        idx = np.nonzero(ok)[0]
+        pos = np.array([np.linalg.norm(camera_center(R[k], t[k]) - expert.position_mm[QUERY_FRAMES[k]])
+                        for k in idx])
+        rot = np.array([_rot_deg(R[k], expert.R[QUERY_FRAMES[k]]) for k in idx])
+        assert np.median(pos) < MEDIAN_POS_MM and pos.max() < MAX_POS_MM, pos
+        assert np.median(rot) < MEDIAN_ROT_DEG and rot.max() < MAX_ROT_DEG, rot
+        assert table["n_inliers"].to_numpy()[ok].min() >= 20
+
+
+def test_predict_pose_continues_a_constant_motion():
+    """Constant angular rate and centre velocity are continued exactly; a stale history gives
+    the last pose; no history gives None."""
+    def pose(s):
+        R = Rotation.from_rotvec(s * np.array([0.02, -0.05, 0.01])).as_matrix()
+        c = np.array([1.0, 2.0, 3.0]) + s * np.array([0.5, -0.2, 0.3])
+        return R, -R @ c
+    history = [(0.0, *pose(0.0)), (0.1, *pose(1.0))]
+    R, t = predict_pose(history, 0.25)
+    R_true, t_true = pose(2.5)
+    assert _rot_deg(R, R_true) < 1e-6 and np.abs(t - t_true).max() < 1e-9
+    R, t = predict_pose(history, 2.0)                        # too long after: the last pose
+    assert np.array_equal(R, history[-1][1]) and np.array_equal(t, history[-1][2])
+    R, t = predict_pose(history[-1:], 0.2)
+    assert np.array_equal(R, history[-1][1])
+    assert predict_pose([], 0.2) is None
+
+
+def test_contrast_normalized_takes_out_the_tip_light():
+    """A frame brightened and stretched (the scope coming closer to the wall) gives nearly
+    the same flow image; the texture's structure is kept (correlation with the original)."""
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (128, 128)).astype(np.float32), (0, 0), 2)
+    base = cv2.normalize(base, None, 30, 150, cv2.NORM_MINMAX)
+    a = contrast_normalized(base.astype(np.uint8), 4.0).astype(float)
+    b = contrast_normalized(np.clip(1.5 * base + 20, 0, 255).astype(np.uint8), 4.0).astype(float)
+    assert np.median(np.abs(a - b)) <= 2.0, np.median(np.abs(a - b))
+    assert np.corrcoef(a.ravel(), base.ravel())[0, 1] > 0.5

@@ -24,8 +24,11 @@ rule localize:
         f"{RESULTS}/benchmarks/localize/{{video}}.tsv"
     params:
         conf=config["localize"],
-    # two cores: features of the next frames are extracted while the current one is matched
-    threads: 2
+    # one core a video: a cohort's videos then run side by side, which keeps both cores of a
+    # two-core machine busy (the tracked frames leave a second thread of one video idle); a
+    # video alone goes faster with `--set-threads localize=2` (its next frames' features
+    # are then extracted while the current one is matched)
+    threads: 1
     resources:
         mem_mb=3000,
         runtime=60,

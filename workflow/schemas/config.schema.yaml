@@ -749,10 +749,12 @@ properties:
         description: >-
           Stop matching a query frame once this many reference frames passed the
           essential-matrix filter (the temporal-prior frames are tried first); 0 tries all.
-          3 rather than 4 saved ~8 ms per frame at the same pose error on the demo.
+          3 rather than 4 saved ~8 ms per frame at the same pose error on the demo; 2 rather
+          than 3, with the tracking of track_frames, another ~4 ms per 320 px frame, with the
+          same frames localized and the same calyx classification on the demo's 8 queries.
         type: integer
         minimum: 0
-        default: 3
+        default: 2
       triangulated_only:
         description: >-
           Match a query frame only to the reference keypoints that observe a 3D point (about
@@ -784,6 +786,15 @@ properties:
         type: string
         enum: [fast, magsac, default, accurate, ransac]
         default: fast
+      essential_max_iters:
+        description: >-
+          Iteration cap of that filter's RANSAC. A candidate that needs more than 300
+          iterations has an inlier ratio near the min_inlier_ratio floor; capping it there
+          halved the filter's time per 320 px demo frame (16 to 9 ms) with the same frames
+          localized.
+        type: integer
+        minimum: 10
+        default: 300
       pnp_max_error_px:
         description: PnP RANSAC threshold in px at 256 px image width (scaled with the width).
         type: number
@@ -834,6 +845,38 @@ properties:
         description: Bridge gaps shorter than this (s) by interpolation; 0 turns bridging off.
         type: number
         minimum: 0
+        default: 0.5
+      track_frames:
+        description: >-
+          Between two frames localized in full (features, matching, PnP), up to this many
+          frames are localized by following the last pose's PnP inliers with Lucas-Kanade
+          optical flow (forward and back) and PnP on them; a frame whose track is lost goes
+          through the full path. 0 localizes every frame in full. On the demo's 8 queries at
+          320 px, 2 tracked 46 % of the frames and, with max_survivors 2 and
+          essential_max_iters 300, took stage 2 from 82 to 47 ms per frame on one core, pose
+          error mean 0.12-0.15 mm against 0.11-0.14 mm, every calyx classified as before.
+        type: integer
+        minimum: 0
+        default: 2
+      track_max_points:
+        description: At most this many of the PnP inliers are followed (the flow's cost).
+        type: integer
+        minimum: 4
+        default: 80
+      track_max_fb_px:
+        description: >-
+          A followed point is kept when the flow back lands within this many px of where it
+          started.
+        type: number
+        exclusiveMinimum: 0
+        default: 0.5
+      track_min_inlier_ratio:
+        description: >-
+          A tracked pose needs min_pnp_inliers PnP inliers that are at least this share of the
+          points carried over from the last frame, else the track is lost.
+        type: number
+        minimum: 0
+        maximum: 1
         default: 0.5
       seed:
         description: Seeds the vocabulary and the PnP RANSAC.
