@@ -19,6 +19,13 @@ into the CT frame, with its ``database.db`` and ``keyframes.parquet``) is loaded
    fixed (``pycolmap.estimate_and_refine_absolute_pose``); accepted with at least
    ``min_pnp_inliers`` inliers that are at least ``min_pnp_inlier_ratio`` of the
    correspondences;
+   Between two frames that go through steps 1-4, up to ``track_frames`` frames are tracked
+   instead (:meth:`_Localizer.track`): the last pose's PnP inliers are followed into the
+   frame by pyramidal Lucas-Kanade optical flow on contrast-normalised images, checked by
+   the flow back, and PnP as in step 4 on them gives the pose. A frame whose track is lost
+   (too few points kept or inliers) goes through steps 1-4. Which frames go through steps
+   1-4 regardless is fixed by their position in the video, so the poses do not depend on
+   the number of threads;
 5. spatio-temporal filters (pure functions, :func:`outside_mesh` and :func:`too_fast`): a camera
    centre outside the CT lumen is rejected, and so is a pose farther from the last accepted one
    than ``max_speed_mm_s * dt + floor_mm`` (the paper's 135 mm/s);
@@ -841,8 +848,9 @@ class _Localizer:
     def flow_image(self, grey: np.ndarray) -> np.ndarray:
         """The (h, w) uint8 frame as optical flow sees it (:func:`contrast_normalized`, over
         4 px at 256 px width): the tip light brightens the wall as the scope comes closer,
-        which raw Lucas-Kanade takes for motion (on a demo reference video, 41 % of the tracks
-        held on raw frames, 71 % after CLAHE, 83 % normalized)."""
+        which raw Lucas-Kanade takes for motion (on 150 frames of a demo reference video,
+        held-out seed 41 A ref2 at 256 px, 41 % of the tracks held on raw frames, 71 % after
+        CLAHE, 83 % normalized)."""
         return contrast_normalized(grey, 4.0 * self.camera.width / 256.0)
 
     def start_track(self, res: _FrameResult, grey: np.ndarray) -> _Track | None:
@@ -861,14 +869,15 @@ class _Localizer:
 
         ``predicted``: the frame's camera-from-CT pose (R (3, 3), t (3,) mm) predicted by
         :func:`predict_pose`; the flow then starts where it projects the points (a point it
-        does not project into the image starts where it was). Each point is followed by
-        pyramidal Lucas-Kanade flow and back; it is kept when the
-        flow succeeded both ways, lands inside the feature mask, and the backward flow ends
-        within ``track_max_fb_px`` of the start. PnP as in step 4 (same threshold, camera
-        fixed) on the kept points and their 3D points gives the pose, accepted with
-        ``min_pnp_inliers`` inliers that are ``min_pnp_inlier_ratio`` of the kept points and
-        ``track_min_inlier_ratio`` of the points carried over. Returns (result, track for the next frame), or (None, None) when the track is
-        lost: the frame then needs steps 1-4.
+        does not project into the image starts where it was). Without it, flow from the old
+        positions tracked 19 % of 600 demo frames at 320 px instead of 48 %. Each point is followed by
+        pyramidal Lucas-Kanade flow and back; it is kept when the flow succeeded both ways,
+        lands inside the feature mask, and the backward flow ends within ``track_max_fb_px``
+        of the start. PnP as in step 4 (same threshold, camera fixed) on the kept points and
+        their 3D points gives the pose, accepted with ``min_pnp_inliers`` inliers that are
+        ``min_pnp_inlier_ratio`` of the kept points and ``track_min_inlier_ratio`` of the
+        points carried over. Returns (result, track for the next frame), or (None, None) when
+        the track is lost: the frame then needs steps 1-4.
         """
         conf = self.conf
         t0 = time.perf_counter()

@@ -172,10 +172,12 @@ def print_table(b: dict) -> None:
               f"registered {acc.get('registered_fraction', float('nan')):.3f}, chamfer "
               f"{acc.get('chamfer_mean_mm', float('nan')):.3f} mm")
     s2 = b["workflow"]["stage2"]
-    print(f"stage 2 (jobs): {s2['s_per_1000_frames']} s per 1000 frames ({s2['frames']} frames)")
+    print(f"stage 2 (jobs): {s2['s_per_1000_frames']} s of job time per 1000 frames ({s2['frames']} "
+          "frames; a localize job takes one core, so on N cores N of them run at a time)")
     if "stage2" in b:
         a = b["stage2"]["all"]
-        print(f"stage 2 (in process, median of {b['stage2']['repeat']}): {a['s_per_1000_frames']:.1f} s per 1000 "
+        print(f"stage 2 (in process, one video at a time on {b['stage2']['threads']} threads, median of "
+              f"{b['stage2']['repeat']}): {a['s_per_1000_frames']:.1f} s per 1000 "
               f"frames (localize {a['localize_ms']:.1f}, visibility {a['visibility_ms']:.1f}, visitation "
               f"{a['visitation_ms']:.2f} ms per frame); localized {a['localized']:.3f}"
               + (f", error {a['err_mean_mm']:.2f} mm" if "err_mean_mm" in a else ""))

@@ -11,15 +11,22 @@ quote medians of repeats and compare ratios on the same machine.
 
     .venv/bin/python scripts/bench_stage2.py results/demo --ground-truth data/demo/ground_truth \\
         --videos phantom-B_expert,phantom-A_trainee-2 --threads 2 --width 320 --repeat 3
+
+``--processes 2 --threads 1`` runs the videos as the workflow does on two cores: one core a
+video, two at a time, each process loading its reference; the pooled line is then the cohort's
+throughput (the per-frame sums over the two cores) and the last line its wall clock.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import multiprocessing as mp
 import statistics
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import cv2  # before pycolmap (see environment-notes.md)
@@ -124,6 +131,13 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     return out
 
 
+def _run_alone(video: str, **kw) -> dict:
+    """:func:`run_video` in a process of its own (its own reference cache)."""
+    row = run_video(kw.pop("results"), video, kw.pop("intrinsics"), cache={}, **kw)
+    print(f"# {video}: {row['localize_ms']:.1f} ms/frame localize", file=sys.stderr)
+    return row
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("results", type=Path, help="results folder of a finished run (frames/, reference/)")
@@ -133,6 +147,9 @@ def main(argv=None) -> int:
     ap.add_argument("--ground-truth", type=Path, default=None, help="synthetic ground-truth folder")
     ap.add_argument("--conf", default=None, help="JSON object of localize overrides")
     ap.add_argument("--threads", type=int, default=2, help="cores for one video (the rule's threads)")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="videos at a time, each in its own process (with --threads 1: the "
+                         "workflow's layout on a machine with that many cores)")
     ap.add_argument("--width", type=int, default=None, help="upscale query frames to this width (px)")
     ap.add_argument("--repeat", type=int, default=1, help="repeats; medians are printed")
     ap.add_argument("--annotations", type=Path, default=None,
@@ -157,17 +174,32 @@ def main(argv=None) -> int:
     conf = make_conf(json.loads(args.conf) if args.conf else None)
     cache: dict = {}
     rows: dict[str, list[dict]] = {v: [] for v in videos}
+    walls = []
+    job = functools.partial(_run_alone, results=results, intrinsics=intr, conf=conf,
+                            threads=args.threads, width=args.width, gt_dir=args.ground_truth,
+                            max_frames=args.max_frames, annotations=args.annotations,
+                            blur_px=args.blur_px)
     for r in range(args.repeat):
-        for v in videos:
-            rows[v].append(run_video(results, v, intr, conf, args.threads, args.width,
-                                     args.ground_truth, cache, args.max_frames,
-                                     args.annotations, args.blur_px))
-            print(f"# repeat {r + 1}/{args.repeat} {v}: {rows[v][-1]['localize_ms']:.1f} ms/frame "
-                  "localize", file=sys.stderr)
+        t0 = time.perf_counter()
+        if args.processes > 1:
+            # the cohort's layout: one process a video, `processes` videos side by side (each
+            # loads its reference, as a Snakemake job does)
+            with ProcessPoolExecutor(args.processes, mp_context=mp.get_context("fork")) as pool:
+                for v, row in zip(videos, pool.map(job, videos)):
+                    rows[v].append(row)
+        else:
+            for v in videos:
+                rows[v].append(run_video(results, v, intr, conf, args.threads, args.width,
+                                         args.ground_truth, cache, args.max_frames,
+                                         args.annotations, args.blur_px))
+                print(f"# repeat {r + 1}/{args.repeat} {v}: {rows[v][-1]['localize_ms']:.1f} "
+                      "ms/frame localize", file=sys.stderr)
+        walls.append(time.perf_counter() - t0)
 
     keys = ("features_ms", "localize_ms", "visibility_ms", "visitation_ms")
     parts = ("features_ms", "retrieval_ms", "matching_ms", "pnp_ms", "tracking_ms")
-    print(f"threads {args.threads}, width {args.width or 'native'}, {args.repeat} repeat(s), medians")
+    print(f"threads {args.threads}, {args.processes} video(s) at a time, width {args.width or 'native'}, "
+          f"{args.repeat} repeat(s), medians")
     print(f"{'video':<22}{'px':>5}{'frames':>7}{'feat ms':>8}{'loc ms':>8}{'vis ms':>8}{'vst ms':>8}"
           f"{'s/1000':>8}{'fps':>7}{'loc %':>7}{'err mean':>9}{'median':>8}{'p90':>7}{'max':>7}{'>10mm':>6}")
     tot_frames, tot = 0, dict.fromkeys(keys, 0.0)
@@ -183,7 +215,7 @@ def main(argv=None) -> int:
         print(f"{v:<22}{first['width']:>5}{first['frames']:>7}{med['features_ms']:>8.1f}"
               f"{med['localize_ms']:>8.1f}{med['visibility_ms']:>8.1f}{med['visitation_ms']:>8.2f}"
               f"{per:>8.1f}{1000 / per:>7.1f}{100 * first['localized']:>7.1f}{acc}")
-    per = sum(tot[k] for k in keys[1:]) / max(tot_frames, 1)
+    per = sum(tot[k] for k in keys[1:]) / max(tot_frames, 1) / args.processes
     print(f"{'pooled':<22}{'':>5}{tot_frames:>7}{tot['features_ms'] / tot_frames:>8.1f}"
           f"{tot['localize_ms'] / tot_frames:>8.1f}{tot['visibility_ms'] / tot_frames:>8.1f}"
           f"{tot['visitation_ms'] / tot_frames:>8.2f}{per:>8.1f}{1000 / per:>7.1f}")
@@ -196,8 +228,13 @@ def main(argv=None) -> int:
                   f"{f.get('n_blurred', 0):>8}{100 * f.get('loc_blurred', float('nan')):>7.1f}{cal:>15}")
         print(f"(blurred: the renderer smeared the frame over {args.blur_px:g} px or more; loc %: "
               "a pose of its own, not interpolated)")
-    print("(s/1000: stage-2 seconds per 1000 frames = the sum of the three steps' ms per frame; "
-          "feat ms is inside loc ms, and runs in worker threads when threads >= 2)")
+    print("(s/1000: stage-2 seconds per 1000 frames = the sum of the three steps' ms per frame, "
+          "over --processes on the pooled line; feat ms is inside loc ms, and runs in worker "
+          "threads when threads >= 2)")
+    wall = statistics.median(walls)
+    print(f"wall clock: {wall:.1f} s for {tot_frames} frames = {1000 * wall / max(tot_frames, 1):.1f} s per "
+          f"1000 frames ({args.processes} video(s) at a time; reference loading"
+          f"{' once per video' if args.processes > 1 else ' once per phantom'} included)")
     print("\nlocalize by step, ms per frame (thread time; medians over repeats, pooled over videos)")
     pooled = {k: sum(statistics.median(x[k] for x in rows[v]) * rows[v][0]["frames"] for v in videos)
               / max(tot_frames, 1) for k in parts}
