@@ -724,8 +724,7 @@ class _Localizer:
         """Step 1 alone (thread-safe: no state is touched), so it can run ahead of the rest;
         with NetVLAD, the frame's global descriptor too."""
         t0 = time.perf_counter()
-        if grey.ndim == 3:
-            grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
+        grey = _as_grey(grey)
         q = self.extractor(grey, self.mask)
         # the same storage round trip as the reference's descriptors, so both sides match alike
         t = self.fconf["type"]
@@ -923,6 +922,12 @@ class _Localizer:
             self.timings["tracking_s"] += time.perf_counter() - t0
 
 
+def _as_grey(image) -> np.ndarray:
+    """(h, w) uint8 as it is, (h, w, 3) BGR converted to grey."""
+    image = np.asarray(image)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
 def _spread(n: int, k: int) -> np.ndarray:
     """Indices of ``k`` of ``n`` items evenly spaced through them (all when ``n <= k``)."""
     if n <= k:
@@ -1065,15 +1070,11 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
     def scheduled(position: int) -> bool:
         return position % cadence == 0
 
-    def _grey(image) -> np.ndarray:
-        image = np.asarray(image)
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
-
     # the features of the next scheduled frames are extracted by the workers while this thread
     # matches and tracks
     def extract_ahead(item):
         position, (_, _, grey) = item
-        return None if grey is None or not scheduled(position) else loc.extract(_grey(grey))
+        return None if grey is None or not scheduled(position) else loc.extract(grey)
 
     stream = ordered_map(extract_ahead, enumerate(frames), workers, depth=6,
                          name="localize-features") if workers >= 2 else \
@@ -1086,7 +1087,7 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
             if grey is None:
                 res = _FrameResult("blurred")
             else:
-                grey = _grey(grey)
+                grey = _as_grey(grey)
                 res = None
                 if cadence > 1 and track is not None and not scheduled(position):
                     res, track = loc.track(track, grey, predict_pose(history, float(t_s)))
