@@ -790,8 +790,8 @@ properties:
         description: >-
           Iteration cap of that filter's RANSAC. A candidate that needs more than 300
           iterations has an inlier ratio near the min_inlier_ratio floor; capping it there
-          halved the filter's time per 320 px demo frame (16 to 9 ms) with the same frames
-          localized.
+          halved the matching time, this filter included, per 320 px demo frame (16 to 9 ms)
+          with the same frames localized.
         type: integer
         minimum: 10
         default: 300
