@@ -580,7 +580,7 @@ def test_pnp_inlier_ratio_gate_rejects_and_accepts(world, index, reference):
 # ---------------------------------------------------------------------- tracking
 def test_tracked_frames_are_as_accurate_as_fully_localized_ones(world, index, reference, query_run):
     """With the default ``track_frames`` most frames between two fully localized ones are
-    tracked, and their poses are held to the same tolerances against the ground truth as the
+    tracked (their features are not extracted: timings are the benchmark's), and their poses are held to the same tolerances against the ground truth as the
     frames that went through steps 1-4; with tracking off every frame is localized in full."""
     ph, scene, _, expert = world
     _, mask = reference
@@ -593,7 +593,6 @@ def test_tracked_frames_are_as_accurate_as_fully_localized_ones(world, index, re
     # cadence 3: at most 2 of 3 frames can be tracked
     assert 0.4 <= meta["tracked"]["tracked_share"] <= 2 / 3 + 1e-9, meta["tracked"]
     assert meta["full"]["tracked_share"] == 0
-    assert meta["tracked"]["timings_s"]["features_s"] < 0.8 * meta["full"]["timings_s"]["features_s"]
     for table in (tracked, full):
         ok, R, t = _poses(table)
         assert ok.mean() >= MIN_LOCALIZED, table.select(["frame", "reason", "n_inliers"]).to_pylist()
