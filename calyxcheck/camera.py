@@ -158,6 +158,18 @@ class Camera:
         xyd = self.distort_normalized(xy)
         return np.stack([xyd[:, 0] * self.fx + self.cx, xyd[:, 1] * self.fy + self.cy], axis=-1)
 
+    def on_image(self, uv: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """(n, 2) pixel coords -> (n,) bool: finite, rounding to a pixel of the image and, with
+        a (height, width) bool ``mask``, to one where it is True."""
+        uv = np.asarray(uv, np.float64)
+        finite = np.all(np.isfinite(uv), axis=1)
+        u = np.where(finite, np.round(uv[:, 0]), -1).astype(np.int64)
+        v = np.where(finite, np.round(uv[:, 1]), -1).astype(np.int64)
+        ok = finite & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+        if mask is not None:
+            ok[ok] = mask[v[ok], u[ok]]
+        return ok
+
     def field_mask(self) -> np.ndarray:
         """(height, width) bool, True inside the circular field stop."""
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))

@@ -887,7 +887,7 @@ class _Localizer:
             if predicted is not None:
                 R, t = predicted
                 uv = self.camera.project(self.index.points(track.point_ids) @ R.T + t)
-                ok = _inside_image(uv, None, self.camera.width, self.camera.height)
+                ok = self.camera.on_image(uv)
                 guess[ok, 0] = uv[ok]
             flow = dict(winSize=self._flow_win, maxLevel=self._flow_levels,
                         flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
@@ -896,7 +896,7 @@ class _Localizer:
             p1, pb = p1.reshape(-1, 2), pb.reshape(-1, 2)
             ok = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & \
                 (np.linalg.norm(pb - track.points, axis=1) <= conf["track_max_fb_px"])
-            ok &= _inside_image(p1, self._inside_mask, self.camera.width, self.camera.height)
+            ok &= self.camera.on_image(p1, self._inside_mask)
             n_need = max(int(conf["min_pnp_inliers"]), 4)
             res = None
             if ok.sum() >= n_need:
@@ -974,18 +974,6 @@ def _pose(res: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         return None, None
     return R, t
-
-
-def _inside_image(xy: np.ndarray, mask: np.ndarray | None, width: int, height: int) -> np.ndarray:
-    """(n, 2) pixels -> (n,) bool: inside the image and, with a (h, w) bool ``mask``, on it."""
-    xy = np.asarray(xy, np.float64)
-    finite = np.all(np.isfinite(xy), axis=1)
-    u = np.where(finite, np.round(xy[:, 0]), -1).astype(np.int64)
-    v = np.where(finite, np.round(xy[:, 1]), -1).astype(np.int64)
-    ok = finite & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    if mask is not None:
-        ok[ok] = mask[v[ok], u[ok]]
-    return ok
 
 
 def _dedupe(q_idx: np.ndarray, p_ids: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

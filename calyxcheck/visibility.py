@@ -492,10 +492,7 @@ def seen_vertices(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray
     uv = np.full((len(cand), 2), np.nan)
     if keep.any():
         uv[keep] = camera.project(p_cam[keep])
-    with np.errstate(invalid="ignore"):
-        iu, iv = np.round(uv[:, 0]), np.round(uv[:, 1])
-        keep &= (iu >= 0) & (iu < camera.width) & (iv >= 0) & (iv < camera.height)
-    keep[keep] = mask[iv[keep].astype(int), iu[keep].astype(int)]
+    keep &= camera.on_image(uv, mask)
     return cand[keep].astype(np.int64)
 
 

@@ -53,3 +53,12 @@ def test_save_load_scaled_and_colmap_params(tmp_path):
     assert np.isclose(big.fx, 2 * cam.fx) and np.isclose(big.cx, 255.5)
     params = cam.to_colmap_params()
     assert params[2] == cam.cx + 0.5 and params[4] == cam.dist[0]
+
+
+def test_on_image_rounds_to_pixels_of_the_image_and_the_mask():
+    cam = Camera.endoscope(8, 6)
+    uv = np.array([[0.0, 0.0], [7.4, 5.4], [7.6, 2.0], [-0.6, 1.0], [np.nan, 1.0], [3.0, 2.0]])
+    np.testing.assert_array_equal(cam.on_image(uv), [True, True, False, False, False, True])
+    mask = np.ones((6, 8), bool)
+    mask[2, 3] = False
+    np.testing.assert_array_equal(cam.on_image(uv, mask), [True, True, False, False, False, False])
