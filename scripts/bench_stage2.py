@@ -131,9 +131,10 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
     return out
 
 
-def _run_alone(video: str, **kw) -> dict:
-    """:func:`run_video` in a process of its own (its own reference cache)."""
-    row = run_video(kw.pop("results"), video, kw.pop("intrinsics"), cache={}, **kw)
+def _run_alone(video: str, run) -> dict:
+    """``run(video, cache=...)`` in a process of its own, with a reference cache of its own
+    (each video loads its reference, as a workflow job does)."""
+    row = run(video, cache={})
     print(f"# {video}: {row['localize_ms']:.1f} ms/frame localize", file=sys.stderr)
     return row
 
@@ -175,23 +176,20 @@ def main(argv=None) -> int:
     cache: dict = {}
     rows: dict[str, list[dict]] = {v: [] for v in videos}
     walls = []
-    job = functools.partial(_run_alone, results=results, intrinsics=intr, conf=conf,
-                            threads=args.threads, width=args.width, gt_dir=args.ground_truth,
-                            max_frames=args.max_frames, annotations=args.annotations,
-                            blur_px=args.blur_px)
+    run = functools.partial(run_video, results, intrinsics=intr, conf=conf, threads=args.threads,
+                            width=args.width, gt_dir=args.ground_truth, max_frames=args.max_frames,
+                            annotations=args.annotations, blur_px=args.blur_px)
     for r in range(args.repeat):
         t0 = time.perf_counter()
         if args.processes > 1:
             # the cohort's layout: one process a video, `processes` videos side by side (each
             # loads its reference, as a Snakemake job does)
             with ProcessPoolExecutor(args.processes, mp_context=mp.get_context("fork")) as pool:
-                for v, row in zip(videos, pool.map(job, videos)):
+                for v, row in zip(videos, pool.map(functools.partial(_run_alone, run=run), videos)):
                     rows[v].append(row)
         else:
             for v in videos:
-                rows[v].append(run_video(results, v, intr, conf, args.threads, args.width,
-                                         args.ground_truth, cache, args.max_frames,
-                                         args.annotations, args.blur_px))
+                rows[v].append(run(v, cache=cache))
                 print(f"# repeat {r + 1}/{args.repeat} {v}: {rows[v][-1]['localize_ms']:.1f} "
                       "ms/frame localize", file=sys.stderr)
         walls.append(time.perf_counter() - t0)
