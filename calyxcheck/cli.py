@@ -17,7 +17,7 @@ def _synth(args: argparse.Namespace) -> int:
 
     cfg = synthesize(args.out, preset=args.preset, seed=args.seed, results=args.results,
                      workers=args.workers, max_frames=args.max_frames, texture=args.texture,
-                     phantoms=args.phantoms, trainees=args.trainees)
+                     phantoms=args.phantoms, trainees=args.trainees, image_px=args.image_px)
     print(f"cohort ready: snakemake --cores 2 --configfile {cfg}")
     return 0
 
@@ -161,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall texture (default: the preset's, realistic)")
     s.add_argument("--phantoms", type=int, default=None, help="number of phantoms (default: the preset's)")
     s.add_argument("--trainees", type=int, default=None, help="trainees per phantom (default: the preset's)")
+    s.add_argument("--image-px", type=int, default=None,
+                   help="frame size, px (default: the preset's: tiny and demo 256, paper 320)")
     s.set_defaults(func=_synth)
 
     f = sub.add_parser("frames", help="stride-sample a video, detect the field of view, score sharpness")

@@ -57,16 +57,17 @@ def stage1_time(results: Path, phantom: str) -> dict:
 
 
 def run_seed(out: Path, seed: int, preset: str, cores: int, trainees: int | None = None,
-             phantoms: int | None = None) -> list[dict]:
+             phantoms: int | None = None, image_px: int | None = None) -> list[dict]:
     """Stage 1 of one synthetic cohort; one dict per phantom (its accuracy.json + timing).
     ``trainees``: trainee videos per phantom (None: the preset's; stage 1 needs none, and the
     phantoms and reference videos are the same whatever the count); ``phantoms``: phantoms per
-    cohort (None: the preset's)."""
+    cohort (None: the preset's); ``image_px``: frame size, px (None: the preset's)."""
     root = out / f"seed-{seed}"
     data, results = root / "data", root / "results"
     if not (data / "config.yaml").is_file():
         extra = [] if trainees is None else ["--trainees", str(trainees)]
         extra += [] if phantoms is None else ["--phantoms", str(phantoms)]
+        extra += [] if image_px is None else ["--image-px", str(image_px)]
         subprocess.run([str(BIN / "calyxcheck"), "synth", "--preset", preset, "--seed", str(seed),
                         "--out", str(data), "--results", str(results), *extra], check=True)
     t0 = time.perf_counter()
@@ -102,6 +103,10 @@ def main() -> int:
                     help="trainee videos per phantom in a new cohort (default: the preset's); "
                          "0 renders no trainee video, which stage 1 does not read (demo seed 5: "
                          "7255 of 10 978 frames)")
+    ap.add_argument("--image-px", type=int, default=None,
+                    help="frame size of a new cohort, px (default: the preset's; demo 256, "
+                         "paper 320): --preset demo --image-px 320 is issue 30's stage-1 time "
+                         "target")
     ap.add_argument("--max-error-mm", type=float, default=2.0)
     ap.add_argument("--max-far-fraction", type=float, default=0.02,
                     help="and at most this share of the cameras more than 3 mm off (the EM "
@@ -113,7 +118,8 @@ def main() -> int:
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
           f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'min/2000':>8}  result")
     for seed in _seeds(args.seeds):
-        for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees, args.phantoms):
+        for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees, args.phantoms,
+                          args.image_px):
             rows.append(r)
             if "error" in r:
                 print(f"{seed:>4} {r['phantom']:<12} {'':>8} {'':>8} {'':>7} {'':>8} {'':>8} {'':>8} "

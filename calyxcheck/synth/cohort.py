@@ -145,7 +145,7 @@ def plan_videos(preset: Preset, phantom_ids: list[str], rng: np.random.Generator
 def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: str | Path | None = None,
                workers: int | None = None, max_frames: int | None = None,
                texture: str | None = None, phantoms: int | None = None,
-               trainees: int | None = None) -> Path:
+               trainees: int | None = None, image_px: int | None = None) -> Path:
     """Generate a whole cohort into ``out`` and return the path of its ``config.yaml``.
 
     Parameters
@@ -160,6 +160,9 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     phantoms, trainees : override the preset's counts (e.g. one ``paper`` phantom with no
         trainees for the stage-1 benchmark). The first phantoms and their reference and
         expert videos are the same as in the whole preset's cohort of that seed.
+    image_px : override the preset's frame size (square, px), e.g. the demo's anatomies and
+        explorations at the paper's 320 px; the anatomies and camera paths (mm) are the same
+        whatever the size.
     """
     import cv2  # before anything that may load pycolmap (see environment-notes.md)
 
@@ -170,6 +173,10 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     pr = PRESETS[preset]
     if texture is not None:
         pr = replace(pr, texture=texture)
+    if image_px is not None:
+        if not 128 <= int(image_px) <= 1080:
+            raise ValueError(f"image_px must be 128-1080, not {image_px}")
+        pr = replace(pr, image_px=int(image_px))
     if phantoms is not None or trainees is not None:
         n_p = pr.n_phantoms if phantoms is None else int(phantoms)
         n_t = pr.n_trainees if trainees is None else int(trainees)
