@@ -81,7 +81,13 @@ default_conf = {
     "face_budget": 60000,      # decimate (quadric error) to at most this many triangles
     "smooth_sigma_vox": 0.7,   # Gaussian sigma of the lumen mask before marching cubes, voxels
     "pelvis_label": 1,         # CT label of the renal pelvis + ureter (not a calyx); 0 = none
+    "surface_voxel_mm": 0.5,   # a surface mesh (STL/PLY/OBJ) is voxelized at this pitch, mm
+    "surface_max_hole_mm": 10.0,  # and its holes up to this size across are filled
+    "calyx_labels": {},        # overrides of calyxcheck.calyxlabels.default_conf
 }
+SURFACE_SUFFIXES = (".stl", ".ply", ".obj")
+# the frames a surface mesh's coordinates may be in, and the flips to RAS
+_MESH_SPACES = {"RAS": (1.0, 1.0, 1.0), "LPS": (-1.0, -1.0, 1.0)}
 
 # World frame = RAS. Sign flips that take each supported NRRD 'space' to RAS.
 _NRRD_SPACES = {
@@ -442,6 +448,125 @@ def read_label_volume(path: str | os.PathLike) -> LabelVolume:
                 "x".join(f"{s:.3g}" for s in vol.spacing_mm),
                 np.unique(vol.labels).tolist())
     return vol
+
+
+def is_surface_mesh(path: str | os.PathLike) -> bool:
+    """True for the surface-mesh formats the stage takes (STL, PLY, OBJ)."""
+    return Path(path).name.lower().endswith(SURFACE_SUFFIXES)
+
+
+def check_space(space: str | None, path) -> str | None:
+    """``space`` upper-cased (``LPS`` | ``RAS``), None when empty; an unknown one is an error."""
+    if space is None or str(space).strip() == "":
+        return None
+    s = str(space).strip().upper()
+    if s not in _MESH_SPACES:
+        raise SegmentationError(f"{path}: unknown space {space!r}: a surface mesh's coordinates "
+                                f"are {' or '.join(_MESH_SPACES)} (3D Slicer exports STL in LPS "
+                                "by default)")
+    return s
+
+
+def _fill_holes(mesh, max_hole_mm: float):
+    """``mesh`` with its holes up to ``max_hole_mm`` across filled (open3d's hole filling,
+    VTK's filter; trimesh's own filled a box's missing face with the wrong diagonal), windings
+    made consistent and normals outward (trimesh)."""
+    import open3d as o3d
+    import trimesh
+
+    t = o3d.t.geometry.TriangleMesh(o3d.core.Tensor(np.asarray(mesh.vertices, np.float64)),
+                                    o3d.core.Tensor(np.asarray(mesh.faces, np.int32)))
+    filled = t.fill_holes(hole_size=float(max_hole_mm) / 2)     # VTK: the hole's radius
+    out = trimesh.Trimesh(filled.vertex.positions.numpy(), filled.triangle.indices.numpy(),
+                          process=True)
+    trimesh.repair.fix_winding(out)
+    return out
+
+
+def read_surface_mesh(path: str | os.PathLike, space: str | None = None,
+                      voxel_mm: float = 0.5, max_hole_mm: float = 10.0) -> LabelVolume:
+    """Read a closed surface of the collecting system and voxelize it into a one-label volume.
+
+    Parameters
+    ----------
+    path : path-like
+        STL, PLY or OBJ, coordinates in mm.
+    space : ``"LPS"`` | ``"RAS"`` | None
+        The frame of the file's coordinates; None: LPS, as 3D Slicer exports by default. LPS
+        coordinates get x and y negated, so the volume is in the RAS frame of label volumes.
+    voxel_mm : float
+        Grid pitch, mm (isotropic).
+    max_hole_mm : float
+        Holes up to this size across (mm) are filled (a cut ureter, a segmentation's pinhole);
+        a larger opening is an error.
+
+    Returns
+    -------
+    LabelVolume
+        ``labels`` (ni, nj, nk) int32, 1 inside the surface; ``affine`` voxel -> RAS mm.
+
+    Raises
+    ------
+    SegmentationError
+        Unreadable file, no triangles, an unknown ``space``, or a surface that is still open
+        after the repairs (holes up to ``max_hole_mm`` filled, windings made consistent).
+    """
+    import trimesh
+
+    path = Path(path)
+    space = check_space(space, path) or "LPS"
+    if not path.is_file():
+        raise SegmentationError(f"{path}: surface mesh not found")
+    if not voxel_mm > 0:
+        raise ValueError(f"surface_voxel_mm must be > 0, got {voxel_mm!r}")
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=True)
+    except Exception as e:  # trimesh raises many types for damaged files
+        raise SegmentationError(f"{path}: cannot read the surface mesh: {e}") from e
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise SegmentationError(f"{path}: no triangles in the file")
+    mesh.vertices = np.asarray(mesh.vertices, np.float64) * np.array(_MESH_SPACES[space])
+    parts = mesh.split(only_watertight=False)
+    if len(parts) > 1:
+        sizes = [abs(float(p.volume)) if p.is_watertight else float(np.prod(p.extents))
+                 for p in parts]
+        order = np.argsort(sizes)[::-1]
+        logger.warning("%s: %d disconnected bodies; keeping the largest (%.2f mL) and dropping "
+                       "%s", path, len(parts), sizes[order[0]] / 1000,
+                       ", ".join(f"{sizes[i] / 1000:.3f} mL" for i in order[1:9]))
+        mesh = parts[int(order[0])]
+    if not mesh.is_watertight:
+        n_open = int(len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)))
+        mesh = _fill_holes(mesh, max_hole_mm)
+        if not (mesh.is_watertight and mesh.is_winding_consistent):
+            raise SegmentationError(
+                f"{path}: the surface is not closed ({n_open} open or non-manifold edges, still "
+                f"open after filling holes up to {max_hole_mm:g} mm across): the lumen needs a "
+                "closed surface; close it (e.g. in 3D Slicer's Segment Editor, or give the "
+                "segmentation itself as .seg.nrrd)")
+        logger.warning("%s: the surface had %d open edges; its holes (up to %g mm) were filled",
+                       path, n_open, max_hole_mm)
+    trimesh.repair.fix_normals(mesh)
+    from .visibility import MeshIndex
+
+    v = np.asarray(mesh.vertices, np.float64)
+    f = np.asarray(mesh.faces, np.int64)
+    lo = v.min(axis=0) - 2 * voxel_mm
+    shape = np.ceil((v.max(axis=0) + 2 * voxel_mm - lo) / voxel_mm).astype(int) + 1
+    index = MeshIndex.from_arrays(v, f, np.zeros(len(v), np.int32), [], name=str(path))
+    ii = [lo[a] + voxel_mm * np.arange(shape[a]) for a in range(3)]
+    inside = np.zeros(tuple(shape), bool)
+    for k in range(shape[2]):         # one slice at a time: memory stays O(ni * nj)
+        gx, gy = np.meshgrid(ii[0], ii[1], indexing="ij")
+        pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, ii[2][k])], axis=1)
+        inside[:, :, k] = index.inside(pts).reshape(gx.shape)
+    affine = np.diag([voxel_mm, voxel_mm, voxel_mm, 1.0])
+    affine[:3, 3] = lo
+    logger.info("%s: %d triangles in %s, %.2f mL, voxelized at %.2f mm into %s voxels", path,
+                len(f), space, abs(float(mesh.volume)) / 1000, voxel_mm, "x".join(map(str, shape)))
+    if not inside.any():
+        raise SegmentationError(f"{path}: no voxel lies inside the surface (is it a thin sheet?)")
+    return LabelVolume(inside.astype(np.int32), affine, {}, path)
 
 
 # ----------------------------------------------------------------------------- calyx table
@@ -806,49 +931,114 @@ def write_ct_mesh(mesh: CTMesh, ply_path: str | os.PathLike,
 
 
 # ----------------------------------------------------------------------------- entry points
+def wants_auto_labels(vol: LabelVolume, calyx_table_path) -> bool:
+    """Whether the calyces are to be labelled automatically: the calyx table says ``auto``, or
+    there is none and the volume holds a single non-background label."""
+    if calyx_table_path is not None and str(calyx_table_path).strip().lower() == "auto":
+        return True
+    if calyx_table_path:
+        return False
+    present = np.unique(vol.labels)
+    return len(present[present > 0]) == 1
+
+
 def main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
          out_ply: str | os.PathLike, out_labels: str | os.PathLike,
-         out_calyces: str | os.PathLike, conf: dict | None = None) -> CTMesh:
-    """Run the stage: read the volume (and calyx table), mesh it, write the three outputs.
+         out_calyces: str | os.PathLike, conf: dict | None = None, *,
+         space: str | None = None, out_segmentation: str | os.PathLike | None = None,
+         out_calyx_tsv: str | os.PathLike | None = None,
+         out_qa: str | os.PathLike | None = None) -> CTMesh:
+    """Run the stage: read the segmentation (and calyx table), label the calyces automatically
+    where it has no per-calyx labels, mesh it, write the outputs.
 
     Parameters
     ----------
     ct_path : path-like
-        CT label volume (see :func:`read_label_volume`).
-    calyx_table_path : path-like or None
-        Calyx table TSV; None (or "") to take names from a ``.seg.nrrd``'s segments.
+        CT label volume (see :func:`read_label_volume`) or a closed surface mesh of the
+        collecting system (STL, PLY, OBJ; see :func:`read_surface_mesh`).
+    calyx_table_path : path-like, ``"auto"`` or None
+        Calyx table TSV; ``"auto"`` for automatic labels (:mod:`calyxcheck.calyxlabels`); None
+        (or "") to take names from a ``.seg.nrrd``'s segments, or automatic labels when the
+        volume holds one label only (a surface mesh always gets automatic labels).
     out_ply, out_labels, out_calyces : path-like
         ``ct_mesh.ply``, ``vertex_labels.parquet``, ``calyces.parquet``.
     conf : dict, optional
         Overrides of :data:`default_conf` (the workflow passes config ``mesh``).
+    space : ``"LPS"`` | ``"RAS"`` | None
+        The frame of a surface mesh's coordinates (None: LPS, 3D Slicer's default). A label
+        volume's frame is its header's; a ``space`` given for one is ignored with a warning.
+    out_segmentation, out_calyx_tsv, out_qa : path-like, optional
+        For review: the labelled volume as a 3D Slicer ``.seg.nrrd`` (one segment per calyx;
+        edit it and give it back as ``ct_path``), the calyx table TSV (label, name, centroid,
+        volume, n_vertices) and the QA picture (PNG; with the centreline tree when the labels
+        are automatic).
 
     Returns
     -------
     CTMesh
     """
+    from . import calyxlabels
+
     conf = {**default_conf, **(conf or {})}
     unknown = set(conf) - set(default_conf)
     if unknown:
         raise ValueError(f"unknown mesh option(s): {', '.join(sorted(unknown))}")
-    vol = read_label_volume(ct_path)
-    table = read_calyx_table(calyx_table_path) if calyx_table_path else None
-    mesh = build_ct_mesh(vol, table, pelvis_label=int(conf["pelvis_label"]),
-                         face_budget=int(conf["face_budget"]),
+    surface = is_surface_mesh(ct_path)
+    if surface:
+        vol = read_surface_mesh(ct_path, space, float(conf["surface_voxel_mm"]),
+                                float(conf["surface_max_hole_mm"]))
+        if calyx_table_path and str(calyx_table_path).strip().lower() != "auto":
+            raise SegmentationError(f"{ct_path}: a surface mesh carries no labels, so calyx "
+                                    f"table {calyx_table_path} cannot name them; give "
+                                    "calyx_table 'auto' (or none)")
+    else:
+        if check_space(space, ct_path) is not None:
+            logger.warning("%s: space %s ignored: a label volume's frame is the one its header "
+                           "declares", ct_path, space)
+        vol = read_label_volume(ct_path)
+    labelling = None
+    if surface or wants_auto_labels(vol, calyx_table_path):
+        labelling = calyxlabels.label_calyces(vol, conf["calyx_labels"])
+        vol, table, pelvis = labelling.volume, labelling.names, calyxlabels.PELVIS
+        table_path = None
+    else:
+        table = read_calyx_table(calyx_table_path) if calyx_table_path else None
+        pelvis, table_path = int(conf["pelvis_label"]), calyx_table_path or None
+    mesh = build_ct_mesh(vol, table, pelvis_label=pelvis, face_budget=int(conf["face_budget"]),
                          smooth_sigma_vox=float(conf["smooth_sigma_vox"]),
-                         calyx_table_path=calyx_table_path or None)
+                         calyx_table_path=table_path)
+    if labelling is not None:
+        mesh.meta["calyx_labels"] = "auto"
+        mesh.meta["calyx_labelling"] = labelling.meta
+    if out_segmentation or out_calyx_tsv or out_qa:
+        review = labelling or calyxlabels.from_labels(vol, mesh)
+        n_vertices = {c["calyx_id"]: c["n_vertices"] for c in mesh.calyces}
+        if out_segmentation:
+            calyxlabels.write_seg_nrrd(review, out_segmentation)
+        if out_calyx_tsv:
+            calyxlabels.write_calyx_tsv(review, out_calyx_tsv, n_vertices)
+        if out_qa:
+            calyxlabels.qa_picture(review, mesh.vertices, mesh.faces, mesh.vertex_labels, out_qa)
     write_ct_mesh(mesh, out_ply, out_labels, out_calyces)
     return mesh
 
 
 def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``mesh`` subcommand's arguments to ``p`` (for ``calyxcheck mesh``)."""
-    p.add_argument("ct", type=Path, help="CT label volume (.nii, .nii.gz, .nrrd, .seg.nrrd)")
-    p.add_argument("--calyces", type=Path, default=None,
-                   help="calyx table TSV (label, name); default: the .seg.nrrd segment names, "
-                        "else label_<n>")
+    p.add_argument("ct", type=Path, help="CT label volume (.nii, .nii.gz, .nrrd, .seg.nrrd) or "
+                                         "a closed surface mesh of the collecting system (.stl, "
+                                         ".ply, .obj)")
+    p.add_argument("--calyces", default=None,
+                   help="calyx table TSV (label, name), or 'auto' to label the calyces from the "
+                        "lumen's centreline; default: the .seg.nrrd segment names, automatic "
+                        "labels for a volume with one label or a surface mesh, else label_<n>")
+    p.add_argument("--space", default=None, choices=["LPS", "RAS", "lps", "ras"],
+                   help="frame of a surface mesh's coordinates (default LPS, as 3D Slicer "
+                        "exports STL); a label volume's is its header's")
     p.add_argument("--out", type=Path, required=True,
                    help="output folder: OUT/ct_mesh.ply, OUT/vertex_labels.parquet, "
-                        "OUT/calyces.parquet")
+                        "OUT/calyces.parquet, and for review OUT/calyx_labels.seg.nrrd, "
+                        "OUT/calyx_table.tsv, OUT/calyx_labels_qa.png")
     p.add_argument("--face-budget", type=int, default=default_conf["face_budget"])
     p.add_argument("--smooth-sigma-vox", type=float, default=default_conf["smooth_sigma_vox"])
     p.add_argument("--pelvis-label", type=int, default=default_conf["pelvis_label"])
@@ -861,7 +1051,9 @@ def run(args: argparse.Namespace) -> int:
             "pelvis_label": args.pelvis_label}
     out = Path(args.out)
     mesh = main(args.ct, args.calyces, out / "ct_mesh.ply", out / "vertex_labels.parquet",
-                out / "calyces.parquet", conf)
+                out / "calyces.parquet", conf, space=args.space,
+                out_segmentation=out / "calyx_labels.seg.nrrd",
+                out_calyx_tsv=out / "calyx_table.tsv", out_qa=out / "calyx_labels_qa.png")
     print(f"{len(mesh.vertices)} vertices, {len(mesh.faces)} triangles, "
           f"{'' if mesh.watertight else 'not '}watertight, {len(mesh.calyces)} calyces -> {out}")
     return 0

@@ -254,8 +254,8 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
         with ``path`` made absolute, ``em_path`` and ``mask_path`` absolute or ``None``, and
         ``line`` (int, the row's line in the sheet).
     phantoms : dict
-        ``phantom_id -> row`` in sheet order, with ``ct_path`` and ``calyx_table`` absolute and
-        ``line`` added.
+        ``phantom_id -> row`` in sheet order, with ``ct_path`` and ``calyx_table`` absolute
+        (``calyx_table`` kept as ``auto`` when it says so) and ``line`` added.
 
     Raises
     ------
@@ -285,7 +285,8 @@ def load_samples(samples_path: str | os.PathLike, phantoms_path: str | os.PathLi
             continue  # duplicate, reported above
         row = dict(row, line=line)
         for col in ("ct_path", "calyx_table"):
-            if row[col]:
+            # 'auto': the calyces are labelled from the lumen's centreline (calyxcheck.calyxlabels)
+            if row[col] and not (col == "calyx_table" and row[col].strip().lower() == "auto"):
                 row[col] = _resolve(row[col], phantoms_path.parent)
         phantoms[pid] = row
 

@@ -8,9 +8,14 @@ run_logged(
     f"mesh {snakemake.wildcards.phantom}",  # noqa: F821
     main,
     snakemake.input.ct,  # noqa: F821
-    snakemake.input.calyx_table or None,  # noqa: F821 -- empty: names from a .seg.nrrd
+    # a table, 'auto', or none (names from a .seg.nrrd; automatic labels for one label)
+    snakemake.input.calyx_table or snakemake.params.labels or None,  # noqa: F821
     out_ply=snakemake.output.ply,  # noqa: F821
     out_labels=snakemake.output.vertex_labels,  # noqa: F821
     out_calyces=snakemake.output.calyces,  # noqa: F821
-    conf=dict(snakemake.params.items()),  # noqa: F821
+    conf=dict(snakemake.params.conf),  # noqa: F821
+    space=snakemake.params.space or None,  # noqa: F821
+    out_segmentation=snakemake.output.segmentation,  # noqa: F821
+    out_calyx_tsv=snakemake.output.calyx_tsv,  # noqa: F821
+    out_qa=snakemake.output.qa,  # noqa: F821
 )

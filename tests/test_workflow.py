@@ -140,6 +140,34 @@ def test_load_samples_valid(tmp_path):
     assert phantoms["P2"]["ct_path"] == str(tmp_path / "data" / "ct" / "P2.nrrd")
 
 
+def test_calyx_table_auto_and_surface_space_pass_through(tmp_path):
+    """'auto' is a mode, not a path; a surface mesh's space column is checked by the schema."""
+    make_cohort(tmp_path)
+    write_tsv(tmp_path / "data" / "phantoms.tsv", ["phantom_id", "ct_path", "calyx_table", "space"],
+              [["P1", "ct/P1.stl", "auto", "LPS"], ["P2", "ct/P2.nrrd", "ct/P2.tsv", ""]])
+    _, phantoms = load(tmp_path)
+    assert phantoms["P1"]["calyx_table"] == "auto" and phantoms["P1"]["space"] == "LPS"
+    assert phantoms["P2"]["calyx_table"] == str(tmp_path / "data" / "ct" / "P2.tsv")
+    write_tsv(tmp_path / "data" / "phantoms.tsv", ["phantom_id", "ct_path", "calyx_table", "space"],
+              [["P1", "ct/P1.stl", "auto", "IJK"], ["P2", "ct/P2.nrrd", "ct/P2.tsv", ""]])
+    with pytest.raises(SheetError, match="IJK"):
+        load(tmp_path)
+
+
+def test_mesh_schema_defaults_are_the_stages_defaults():
+    from calyxcheck import calyxlabels, segmentation
+
+    schema = yaml.safe_load((SCHEMAS / "config.schema.yaml").read_text())["properties"]["mesh"]["properties"]
+    assert set(schema) == set(segmentation.default_conf)
+    for key, sub in schema.items():
+        if key != "calyx_labels":
+            assert sub["default"] == segmentation.default_conf[key], key
+    labels = schema["calyx_labels"]["properties"]
+    assert set(labels) == set(calyxlabels.default_conf)
+    for key, sub in labels.items():
+        assert sub["default"] == calyxlabels.default_conf[key], key
+
+
 def test_load_samples_without_em_column(tmp_path):
     make_cohort(tmp_path)
     write_tsv(tmp_path / "data" / "videos.tsv", HEADER[:-1], [r[:-1] for r in VIDEO_ROWS])

@@ -30,10 +30,7 @@ class Phantom:
         The volume is stored with its x and y axes reversed (a negative-spacing affine, as
         scanners in LPS produce after conversion to RAS), so readers must honour the affine.
         """
-        nx, ny, _ = self.labels.shape
-        a = np.diag([-self.voxel_mm, -self.voxel_mm, self.voxel_mm, 1.0])
-        a[:3, 3] = self.origin + np.array([(nx - 1) * self.voxel_mm, (ny - 1) * self.voxel_mm, 0.0])
-        return a
+        return flipped_affine(self.labels.shape, self.origin, self.voxel_mm)
 
     def nifti_data(self) -> np.ndarray:
         """The label volume in the storage order that matches :meth:`nifti_affine`."""
@@ -46,6 +43,23 @@ class Phantom:
         for c in self.stone_spheres:
             ok &= np.linalg.norm(p - c[:3], axis=1) > c[3] + margin_mm
         return ok
+
+
+def flipped_affine(shape: tuple[int, int, int], origin: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """(4, 4) voxel -> world affine of a grid (world axes, voxel (0, 0, 0) at ``origin`` mm)
+    stored with its x and y axes reversed, as :meth:`Phantom.nifti_affine` writes it."""
+    nx, ny, _ = shape
+    a = np.diag([-voxel_mm, -voxel_mm, voxel_mm, 1.0])
+    a[:3, 3] = np.asarray(origin, float) + np.array([(nx - 1) * voxel_mm, (ny - 1) * voxel_mm, 0.0])
+    return a
+
+
+def anatomy_label_volume(anatomy: Anatomy, voxel_mm: float = CT_VOXEL_MM):
+    """The anatomy's CT labels as the generator writes them, without the wall mesh and stones
+    of :func:`build_phantom`: ``(labels (ni, nj, nk) int32 in storage order, affine (4, 4))``."""
+    labels, _, origin = anatomy.label_volume(voxel_mm)
+    return (np.ascontiguousarray(labels[::-1, ::-1, :]).astype(np.int32),
+            flipped_affine(labels.shape, origin, voxel_mm))
 
 
 def build_phantom(seed: int, params: AnatomyParams = AnatomyParams(), n_stones: tuple[int, int] = (2, 4)) -> Phantom:

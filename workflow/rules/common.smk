@@ -202,8 +202,21 @@ def ct_volume(wildcards):
 
 def calyx_table(wildcards):
     """Calyx table (label -> name TSV) of one phantom_id (absolute, from the phantom sheet);
-    none when the sheet leaves it empty (the names then come from a .seg.nrrd's segments)."""
-    return PHANTOMS[wildcards.phantom].get("calyx_table") or []
+    none when the sheet leaves it empty (the names then come from a .seg.nrrd's segments) or
+    says 'auto' (the calyces are labelled automatically: calyx_labels_mode)."""
+    value = PHANTOMS[wildcards.phantom].get("calyx_table") or ""
+    return [] if value.strip().lower() in ("", "auto") else value
+
+
+def calyx_labels_mode(wildcards):
+    """'auto' when the phantom sheet asks for automatic calyx labels, else ''."""
+    value = PHANTOMS[wildcards.phantom].get("calyx_table") or ""
+    return "auto" if value.strip().lower() == "auto" else ""
+
+
+def ct_space(wildcards):
+    """Frame of a surface-mesh ct_path (phantom sheet column 'space'; '' = the default)."""
+    return PHANTOMS[wildcards.phantom].get("space") or ""
 
 
 def ct_mesh(phantom):

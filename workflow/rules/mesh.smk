@@ -1,7 +1,9 @@
-# Stage 'mesh' (segmentation): each phantom's CT label volume -> the lumen wall as a labelled
-# triangle mesh in millimetres (ct_mesh.ply), the CT label of every vertex (vertex_labels.parquet)
-# and one row per calyx (calyces.parquet). See calyxcheck/segmentation.py. The input functions
-# ct_volume and calyx_table live in common.smk.
+# Stage 'mesh' (segmentation): each phantom's CT segmentation (label volume or closed surface
+# mesh) -> the lumen wall as a labelled triangle mesh in millimetres (ct_mesh.ply), the calyx
+# label of every vertex (vertex_labels.parquet) and one row per calyx (calyces.parquet). A
+# segmentation without per-calyx labels is labelled from its centreline (calyxlabels.py). For
+# review: the labels as a 3D Slicer .seg.nrrd, the calyx table and a QA picture. See
+# calyxcheck/segmentation.py; the input functions live in common.smk.
 
 
 rule mesh:
@@ -12,14 +14,17 @@ rule mesh:
         ply=f"{RESULTS}/reference/{{phantom}}/ct_mesh.ply",
         vertex_labels=f"{RESULTS}/reference/{{phantom}}/vertex_labels.parquet",
         calyces=f"{RESULTS}/reference/{{phantom}}/calyces.parquet",
+        segmentation=f"{RESULTS}/reference/{{phantom}}/calyx_labels.seg.nrrd",
+        calyx_tsv=f"{RESULTS}/reference/{{phantom}}/calyx_table.tsv",
+        qa=f"{RESULTS}/reference/{{phantom}}/calyx_labels_qa.png",
     log:
         f"{RESULTS}/logs/mesh/{{phantom}}.log",
     benchmark:
         f"{RESULTS}/benchmarks/mesh/{{phantom}}.tsv"
     params:
-        face_budget=config["mesh"]["face_budget"],
-        smooth_sigma_vox=config["mesh"]["smooth_sigma_vox"],
-        pelvis_label=config["mesh"]["pelvis_label"],
+        conf=config["mesh"],
+        labels=calyx_labels_mode,
+        space=ct_space,
     threads: 1
     resources:
         # A 512 x 512 x 600 CT is ~160 M voxels; the lumen's bounding box, which is what the

@@ -265,6 +265,69 @@ properties:
         type: integer
         minimum: 0
         default: 1
+      surface_voxel_mm:
+        description: >-
+          A surface mesh given as ct_path (STL, PLY, OBJ) is voxelized at this pitch (mm) and
+          meshed like a label volume.
+        type: number
+        exclusiveMinimum: 0
+        maximum: 2
+        default: 0.5
+      surface_max_hole_mm:
+        description: >-
+          Holes of such a surface up to this size across (mm) are filled (a cut ureter, a
+          pinhole of the segmentation); a larger opening is an error.
+        type: number
+        minimum: 0
+        default: 10.0
+      calyx_labels:
+        description: >-
+          Automatic calyx labels (calyxcheck/calyxlabels.py), for a segmentation with one
+          label for the whole collecting system or calyx_table 'auto' in the phantom sheet.
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          smooth_mm:
+            description: >-
+              Gaussian sigma (mm) with which the lumen mask is blurred before its centreline
+              is traced, so a hand segmentation's voxel steps grow no branches; 0: none.
+            type: number
+            minimum: 0
+            default: 1.0
+          teasar_scale:
+            description: >-
+              TEASAR: after each path to a new terminal, voxels within teasar_scale x the
+              lumen radius + teasar_const_mm of the path are not targets any more.
+            type: number
+            exclusiveMinimum: 0
+            default: 1.5
+          teasar_const_mm:
+            description: >-
+              The constant part of TEASAR's invalidation radius, mm. The radius is the
+              distance to the nearest wall, which in a flat, dilated lumen is half its
+              thickness; this keeps such a lumen from growing parallel branches (the real
+              dilated phantom segmentation tried: 98 terminal branches at 2 mm, 17 at 6 mm, 11
+              or 12 calyces for 5-8 mm; generated anatomies were the same for 2-6 mm).
+            type: number
+            minimum: 0
+            default: 6.0
+          min_branch_mm:
+            description: >-
+              A terminal branch is a calyx when it reaches this far (mm) beyond the lumen
+              radius at its junction; shorter ones are stubs of a wide lumen and are pruned.
+            type: number
+            minimum: 0
+            default: 5.0
+          root_mm:
+            description: >-
+              The ureter's free end, [x, y, z] RAS mm, where the centreline tree is rooted;
+              null: the most inferior free end of the tree.
+            type: [array, "null"]
+            items: {type: number}
+            minItems: 3
+            maxItems: 3
+            default: null
 
   reconstruct:
     description: >-
