@@ -1,9 +1,10 @@
 """Automatic calyx labels for a collecting system segmented as one piece.
 
 A lab's CT of a phantom usually holds one "collecting system" segment, not one label per
-calyx. This module labels it: the lumen's centreline tree is built by TEASAR skeletonization
-(`kimimaro <https://github.com/seung-lab/kimimaro>`_), rooted at the ureter and pruned of the
-stubs a wide lumen grows; every terminal branch beyond the pelvis is a minor calyx (cup plus
+calyx. This module labels it: the lumen's centreline tree is built by TEASAR
+(`kimimaro <https://github.com/seung-lab/kimimaro>`_, the default) or by scikit-image's 3-D
+thinning (``skeletonize``, Lee et al. 1994, made a tree by a minimum spanning tree), rooted at
+the ureter and pruned of the stubs a wide lumen grows; every terminal branch beyond the pelvis is a minor calyx (cup plus
 infundibulum up to where it leaves its parent's lumen); the pelvis, the ureter and the major
 infundibula keep the pelvis label (1), as the paper leaves them unscored. Every lumen voxel then
 takes the label of its nearest centreline vertex *along the lumen* (a geodesic distance over the
@@ -43,20 +44,25 @@ AUTO = "auto"      # the calyx-table value (sheet column / --calyces) that asks 
 PELVIS = 1         # the label of the pelvis, ureter and major infundibula
 
 default_conf = {
-    # TEASAR: after each path to a new terminal, voxels within scale * radius + const (mm) of
-    # the path are invalidated, so one lumen gives one branch however wide it is. The radius is
-    # the distance to the nearest wall, which in a flat, dilated lumen is half its thickness,
-    # not its width: const is what keeps such a lumen from growing parallel branches (on the
-    # real, dilated phantom segmentation of ../shared/data/pcnl: 98 terminal branches with
-    # const 2 mm, 17 with 6 mm; 11-12 calyces for any const of 5-8 mm; the generated anatomies
-    # came out the same for 2-6 mm)
+    # how the centreline is traced: 'teasar' (kimimaro's TEASAR, GPL-3.0: shortest paths from
+    # the root to the farthest lumen voxel left, again and again) or 'thinning' (scikit-image's
+    # 3-D thinning, BSD). On the real, dilated phantom segmentation of ../shared/data/pcnl,
+    # thinning found 5-8 calyces and TEASAR 11-12; on generated anatomies they came out alike
+    "skeleton": "teasar",
     # the lumen mask is blurred by a Gaussian of this sigma (mm) and cut at 0.5 before the
     # centreline is traced, so a hand segmentation's voxel steps and bumps grow no branches
     "smooth_mm": 1.0,
+    # TEASAR: after each path to a new terminal, voxels within scale * radius + const (mm) of
+    # the path are no targets any more, so one lumen gives one branch however wide it is. The
+    # radius is the distance to the nearest wall, which in a flat, dilated lumen is half its
+    # thickness, not its width: const keeps such a lumen from growing parallel branches (on the
+    # real segmentation above: 98 terminal branches with const 2 mm, 17 with 6 mm, and 11-12
+    # calyces for any const of 5-8 mm; the generated anatomies came out the same for 2-6 mm)
     "teasar_scale": 1.5,
     "teasar_const_mm": 6.0,
-    # a terminal branch is a calyx when it reaches this far (mm) beyond the lumen radius at its
-    # junction; shorter ones are the stubs a wide lumen grows and are pruned
+    # a terminal branch is a calyx when its far wall (tip vertex plus its radius) lies this far
+    # (mm) beyond the wall of the lumen it opens from (the radius at its junction); shorter ones
+    # are the stubs a wide lumen grows and are pruned
     "min_branch_mm": 5.0,
     # the ureter's free end (RAS mm); None: the most inferior free end of the tree
     "root_mm": None,
@@ -130,10 +136,24 @@ def _largest_component(mask: np.ndarray, voxel_ml: float, name: str) -> np.ndarr
 
 
 # ----------------------------------------------------------------------------- the tree
-def _skeleton(sub: np.ndarray, spacing: np.ndarray, conf: dict, name: str):
-    """TEASAR skeleton of the (ni, nj, nk) bool ``sub``: (vertices (n, 3) in index units of
-    ``sub``, edges (m, 2), radius (n,) mm)."""
-    import kimimaro
+def _skeleton_teasar(sub: np.ndarray, spacing: np.ndarray, conf: dict, name: str):
+    """TEASAR skeleton (kimimaro) of the (ni, nj, nk) bool ``sub`` on a grid of ``spacing`` mm:
+    ``(vertices (n, 3) in index units of sub, edges (n - 1, 2), radius (n,) mm)``. The mask is
+    blurred by ``smooth_mm`` and cut at 0.5 first."""
+    try:
+        import kimimaro
+    except ImportError as e:
+        raise SegmentationError(f"{name}: mesh.calyx_labels.skeleton 'teasar' needs kimimaro "
+                                "(pip install kimimaro==5.8.5; GPL-3.0), or choose 'thinning'") from e
+    from scipy import ndimage
+
+    smooth = float(conf["smooth_mm"])
+    if smooth > 0:
+        pad = int(np.ceil(3 * smooth / spacing.min())) + 1
+        blurred = ndimage.gaussian_filter(np.pad(sub, pad).astype(np.float32), smooth / spacing,
+                                          mode="constant")[pad:-pad, pad:-pad, pad:-pad] > 0.5
+        if blurred.any():
+            sub = _largest_component(blurred, float(np.prod(spacing)) / 1000.0, name)
 
     skels = kimimaro.skeletonize(
         np.ascontiguousarray(sub, np.uint8),
@@ -149,6 +169,70 @@ def _skeleton(sub: np.ndarray, spacing: np.ndarray, conf: dict, name: str):
     s = skels[1]
     return (np.asarray(s.vertices, np.float64) / spacing, np.asarray(s.edges, np.int64),
             np.asarray(s.radius, np.float64))
+
+
+def _skeleton_thinning(sub: np.ndarray, spacing: np.ndarray, conf: dict, name: str):
+    """Centreline tree by thinning of the (ni, nj, nk) bool lumen ``sub`` on a grid of
+    ``spacing`` mm:
+    ``(vertices (n, 3) in index units of sub, edges (n - 1, 2), radius (n,) mm)``.
+
+    The mask is resampled to isotropic voxels of the finest spacing, blurred by ``smooth_mm``
+    and cut at 0.5, and thinned to curves by scikit-image's ``skeletonize`` (Lee et al. 1994);
+    the skeleton voxels, joined to their 26 neighbours, are made a tree by the minimum spanning
+    tree of their largest connected part (which breaks the loop of a lumen with a hole and
+    the little triangles of a 26-connected junction). The radius is the distance to the wall.
+    """
+    from scipy import ndimage
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+    from skimage.morphology import skeletonize
+
+    iso = float(spacing.min())
+    shape = np.maximum(np.rint((np.array(sub.shape) - 1) * spacing / iso).astype(int) + 1, 1)
+    scale = (np.array(sub.shape) - 1) / np.maximum(shape - 1, 1)   # iso index -> sub index
+    grid = np.pad(sub.astype(np.float32), 2)
+    if np.allclose(spacing, iso):
+        field_ = grid
+    else:
+        coords = np.meshgrid(*[np.arange(-2, n + 2) * sc + 2 for n, sc in zip(shape, scale)],
+                             indexing="ij", sparse=True)
+        field_ = ndimage.map_coordinates(grid, np.broadcast_arrays(*coords), order=1, cval=0.0)
+    smooth = float(conf["smooth_mm"])
+    if smooth > 0:
+        field_ = ndimage.gaussian_filter(field_, smooth / iso, mode="constant")
+    lumen = field_ > 0.5
+    if not lumen.any():
+        lumen = field_ > 0
+    lumen = _largest_component(lumen, iso ** 3 / 1000.0, name)
+    skel = skeletonize(lumen)
+    pts = np.argwhere(skel)
+    if len(pts) < 2:
+        raise SegmentationError(f"{name}: the centreline of the lumen could not be built (the "
+                                "lumen is a few voxels wide or fewer)")
+    idx = -np.ones(skel.shape, np.int64)
+    idx[tuple(pts.T)] = np.arange(len(pts))
+    rows, cols, wts = [], [], []
+    for d in np.argwhere(np.ones((3, 3, 3), bool)) - 1:
+        if tuple(d) <= (0, 0, 0):
+            continue                    # 13 of the 26 offsets: each pair once
+        q = pts + d
+        j = idx[tuple(np.clip(q, 0, np.array(skel.shape) - 1).T)]
+        ok = (j >= 0) & np.all((q >= 0) & (q < skel.shape), axis=1)
+        rows.append(np.flatnonzero(ok))
+        cols.append(j[ok])
+        wts.append(np.full(int(ok.sum()), iso * float(np.linalg.norm(d))))
+    n = len(pts)
+    g = coo_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    keep = comp == np.bincount(comp).argmax()
+    remap = -np.ones(n, np.int64)
+    remap[keep] = np.arange(int(keep.sum()))
+    mst = minimum_spanning_tree(g.tocsr()[keep][:, keep]).tocoo()
+    edges = np.stack([mst.row, mst.col], axis=1).astype(np.int64)
+    dist = ndimage.distance_transform_edt(np.pad(lumen, 1), sampling=iso)[1:-1, 1:-1, 1:-1]
+    kept = pts[keep]
+    radius = dist[tuple(kept.T)].astype(np.float64)
+    return (kept - 2) * scale, edges, radius
 
 
 def _adjacency(n: int, edges: np.ndarray) -> list[list[int]]:
@@ -214,7 +298,9 @@ def _build_tree(vox: np.ndarray, edges: np.ndarray, radius: np.ndarray, world, c
                 continue
             path = path if path[0] == ends[0] else path[::-1]
             junction = path[-1]
-            reach = _path_length(v, path) - radius[junction]
+            # how far the calyx's far wall (its tip vertex plus its radius) lies beyond the
+            # wall of the lumen it opens from
+            reach = _path_length(v, path) + radius[path[0]] - radius[junction]
             if reach < min_mm:
                 stubs.append((reach, path))
         if not stubs:
@@ -371,17 +457,11 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
     def world(ijk_sub: np.ndarray) -> np.ndarray:
         return (ijk_sub + lo_c) @ affine[:3, :3].T + affine[:3, 3]
 
-    smooth = float(conf["smooth_mm"])
-    if smooth > 0:
-        from scipy import ndimage
-
-        pad = int(np.ceil(3 * smooth / spacing.min())) + 1
-        blurred = ndimage.gaussian_filter(np.pad(sub, pad).astype(np.float32), smooth / spacing,
-                                          mode="constant")[pad:-pad, pad:-pad, pad:-pad] > 0.5
-        traced = _largest_component(blurred, voxel_ml, name) if blurred.any() else sub
-    else:
-        traced = sub
-    vox, edges, radius = _skeleton(traced, spacing, conf, name)
+    if conf["skeleton"] not in ("teasar", "thinning"):
+        raise ValueError(f"mesh.calyx_labels.skeleton must be 'teasar' or 'thinning', not "
+                         f"{conf['skeleton']!r}")
+    skeleton = _skeleton_teasar if conf["skeleton"] == "teasar" else _skeleton_thinning
+    vox, edges, radius = skeleton(sub, spacing, conf, name)
     t_skel = time.perf_counter() - t0
     tree, branches, counts = _build_tree(vox, edges, radius, world, conf, name)
     if len(branches) < 2:

@@ -58,6 +58,13 @@ def test_auto_labels_match_the_generated_truth(tiny_anatomy, tiny_labelled):
     assert np.array_equal(tiny_labelled.volume.labels > 0, truth.labels > 0)
 
 
+def test_thinning_backend_matches_the_generated_truth_too(tiny_anatomy):
+    truth, merged = tiny_anatomy
+    s = compare_labels(truth.labels, label_calyces(merged, {"skeleton": "thinning"}).volume.labels)
+    assert s["n_true"] == s["n_auto"] == 4 and min(s["dice"].values()) >= 0.85, s["dice"]
+    assert not s["split"] and not s["merged"]
+
+
 def test_names_are_unique_and_ordered_superior_first(tiny_labelled):
     names = [c["name"] for c in tiny_labelled.calyces]
     assert len(set(names)) == len(names)

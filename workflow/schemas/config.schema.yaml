@@ -288,10 +288,20 @@ properties:
         additionalProperties: false
         default: {}
         properties:
+          skeleton:
+            description: >-
+              How the lumen's centreline is traced: teasar (kimimaro's TEASAR, GPL-3.0) or
+              thinning (scikit-image's 3-D thinning, BSD). On the real dilated phantom
+              segmentation tried, thinning found 5 calyces and TEASAR 12; on generated
+              anatomies both were right (environment-notes.md).
+            type: string
+            enum: [teasar, thinning]
+            default: teasar
           smooth_mm:
             description: >-
-              Gaussian sigma (mm) with which the lumen mask is blurred before its centreline
-              is traced, so a hand segmentation's voxel steps grow no branches; 0: none.
+              Gaussian sigma (mm) with which the lumen mask is blurred and cut at 0.5 before
+              its centreline is traced, so a hand segmentation's voxel steps grow no
+              branches; 0: none.
             type: number
             minimum: 0
             default: 1.0
@@ -314,8 +324,9 @@ properties:
             default: 6.0
           min_branch_mm:
             description: >-
-              A terminal branch is a calyx when it reaches this far (mm) beyond the lumen
-              radius at its junction; shorter ones are stubs of a wide lumen and are pruned.
+              A terminal branch is a calyx when its far wall (its tip plus the lumen radius
+              there) lies this far (mm) beyond the wall of the lumen it opens from (the radius
+              at its junction); shorter ones are stubs of a wide lumen and are pruned.
             type: number
             minimum: 0
             default: 5.0
