@@ -47,7 +47,7 @@ default_conf = {
     # how the centreline is traced: 'teasar' (kimimaro's TEASAR, GPL-3.0: shortest paths from
     # the root to the farthest lumen voxel left, again and again) or 'thinning' (scikit-image's
     # 3-D thinning, BSD). On the real, dilated phantom segmentation of ../shared/data/pcnl,
-    # thinning found 5-8 calyces and TEASAR 11-12; on generated anatomies they came out alike
+    # thinning found 5 calyces and TEASAR 10-12; on generated anatomies they came out alike
     "skeleton": "teasar",
     # the lumen mask is blurred by a Gaussian of this sigma (mm) and cut at 0.5 before the
     # centreline is traced, so a hand segmentation's voxel steps and bumps grow no branches
@@ -56,7 +56,7 @@ default_conf = {
     # the path are no targets any more, so one lumen gives one branch however wide it is. The
     # radius is the distance to the nearest wall, which in a flat, dilated lumen is half its
     # thickness, not its width: const keeps such a lumen from growing parallel branches (on the
-    # real segmentation above: 98 terminal branches with const 2 mm, 17 with 6 mm, and 11-12
+    # real segmentation above: 77 terminal branches with const 2 mm, 17 with 6 mm, and 10-12
     # calyces for any const of 5-8 mm; the generated anatomies came out the same for 2-6 mm)
     "teasar_scale": 1.5,
     "teasar_const_mm": 6.0,
@@ -64,6 +64,12 @@ default_conf = {
     # (mm) beyond the wall of the lumen it opens from (the radius at its junction); shorter ones
     # are the stubs a wide lumen grows and are pruned
     "min_branch_mm": 5.0,
+    # a calyx must own at least this much lumen (mL) once every voxel has taken its nearest
+    # branch along the lumen; a branch that runs inside a wide lumen owns almost none (its
+    # voxels go to the wider lumen around it) and is given back to the pelvis (on the real
+    # segmentation above, two such branches owned 2-3 voxels; the smallest calyx kept there
+    # holds 0.11 mL, and the generated anatomies' smallest 0.50 mL)
+    "min_calyx_ml": 0.02,
     # the ureter's free end (RAS mm); None: the most inferior free end of the tree
     "root_mm": None,
 }
@@ -389,6 +395,31 @@ def _geodesic_owner(sub: np.ndarray, spacing: np.ndarray, src_vox: np.ndarray,
     return owner[:n]
 
 
+def _drop_empty(tree: CenterlineTree, branches: list[list[int]], vlab: np.ndarray,
+                voxel_ml: float, min_ml: float, name: str):
+    """Give the calyx branches that own less than ``min_ml`` of lumen back to the pelvis.
+
+    ``vlab`` (n_lumen_voxels,) holds PELVIS or -(k+1) for the k-th branch, as ``tree.labels``
+    does; both are relabelled so that the kept branches are numbered 0.. in their old order.
+    Returns (tree, kept branches, vlab, how many were dropped)."""
+    k = len(branches)
+    owned = np.bincount(np.maximum(-vlab - 1, 0)[vlab < 0], minlength=k)[:k] * voxel_ml
+    keep = owned >= min_ml
+    if keep.all():
+        return tree, branches, vlab, 0
+    log.info("%s: %d calyx branch(es) own less than %g mL of lumen (%s mL) and are pelvis: "
+             "they run inside a wider lumen", name, int((~keep).sum()), min_ml,
+             ", ".join(f"{x:.3f}" for x in owned[~keep]))
+    new = np.full(k + 1, PELVIS, np.int64)           # index: -label - 1 (0..k-1); k: PELVIS
+    new[np.flatnonzero(keep)] = -(np.arange(int(keep.sum())) + 1)
+
+    def relabel(x: np.ndarray) -> np.ndarray:
+        return np.where(x < 0, new[np.maximum(-x - 1, 0)], PELVIS).astype(x.dtype)
+
+    tree.labels = relabel(tree.labels)
+    return tree, [b for b, ok in zip(branches, keep) if ok], relabel(vlab), int((~keep).sum())
+
+
 # ----------------------------------------------------------------------------- names
 def _names(centroids: np.ndarray, lumen_mm: np.ndarray) -> tuple[np.ndarray, list[str]]:
     """Order (superior first along the kidney's long axis) and pole-face names of calyces with
@@ -480,6 +511,13 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
     lumen_ijk = np.argwhere(sub)
     lumen_mm = world(lumen_ijk.astype(np.float64))
     vlab = np.where(owner >= 0, tree.labels[np.maximum(owner, 0)], PELVIS)
+    tree, branches, vlab, counts["n_empty"] = _drop_empty(tree, branches, vlab, voxel_ml,
+                                                          float(conf["min_calyx_ml"]), name)
+    if len(branches) < 2:
+        raise SegmentationError(
+            f"{name}: only {len(branches)} calyx branch(es) own at least "
+            f"{conf['min_calyx_ml']} mL of lumen: at least 2 calyces are needed. Label its "
+            "calyces by hand (a calyx table)")
     cents = np.array([lumen_mm[vlab == -(k + 1)].mean(axis=0) if (vlab == -(k + 1)).any()
                       else tree.vertices[branches[k][0]] for k in range(len(branches))])
     order, names = _names(cents, lumen_mm[vlab < 0] if (vlab < 0).sum() >= 3 else lumen_mm)
@@ -509,8 +547,9 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
             "lumen_ml": float(sub.sum()) * voxel_ml,
             "timings_s": {"skeleton": round(t_skel, 2), "geodesic": round(t_geo, 2),
                           "total": round(time.perf_counter() - t0, 2)}}
-    log.info("%s: %d calyces from %d terminal branches (%d stubs pruned) in %.1f s: %s", name,
-             len(calyces), counts["n_terminal_branches"], counts["n_pruned"],
+    log.info("%s: %d calyces from %d terminal branches (%d stubs pruned, %d owning no lumen) "
+             "in %.1f s: %s", name,
+             len(calyces), counts["n_terminal_branches"], counts["n_pruned"], counts["n_empty"],
              meta["timings_s"]["total"],
              ", ".join(f"{c['label']}={c['name']} ({c['volume_ml']:.2f} mL)" for c in calyces))
     return CalyxLabelling(labelled, calyces, tree, meta)

@@ -96,7 +96,8 @@ def main() -> int:
         lab = label_calyces(vol, conf)
         secs = time.perf_counter() - t0
         print(f"{args.real}: {len(lab.calyces)} calyces ({lab.meta['n_terminal_branches']} "
-              f"terminal branches, {lab.meta['n_pruned']} pruned), {lab.meta['lumen_ml']:.1f} mL, "
+              f"terminal branches, {lab.meta['n_pruned']} pruned, {lab.meta['n_empty']} owning no "
+              f"lumen), {lab.meta['lumen_ml']:.1f} mL, "
               f"{secs:.1f} s (read included); peak RSS "
               f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
         for c in lab.calyces:

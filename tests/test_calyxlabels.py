@@ -227,6 +227,19 @@ def test_unknown_option_is_refused():
         label_calyces(vol, {"teasar_sclae": 2})
 
 
+def test_a_branch_that_owns_no_lumen_goes_back_to_the_pelvis():
+    """Three calyx branches, the middle one owning 2 voxels (0.002 mL): it becomes pelvis, and
+    the others keep their order, numbered without the gap."""
+    tree = calyxlabels.CenterlineTree(np.zeros((4, 3)), np.array([[0, 1], [0, 2], [0, 3]]),
+                                      np.ones(4), np.array([1, -1, -2, -3], np.int32), 0)
+    vlab = np.array([1] * 10 + [-1] * 500 + [-2] * 2 + [-3] * 300, np.int32)
+    branches = [[1, 0], [2, 0], [3, 0]]
+    tree, kept, vlab2, n = calyxlabels._drop_empty(tree, branches, vlab, 0.001, 0.02, "x")
+    assert n == 1 and kept == [[1, 0], [3, 0]]
+    assert tree.labels.tolist() == [1, -1, 1, -2]
+    assert (vlab2 == -1).sum() == 500 and (vlab2 == -2).sum() == 300 and (vlab2 == 1).sum() == 12
+
+
 # ----------------------------------------------------------------------------- real data
 @pytest.mark.skipif(not REAL.is_file(), reason=f"{REAL} is absent: the real phantom segmentation "
                                                "is development data in ../shared/data, not part "
@@ -240,4 +253,8 @@ def test_real_phantom_segmentation_gets_calyx_labels(tmp_path):
     assert mesh.watertight and mesh.meta["calyx_labels"] == "auto"
     assert 7 <= len(mesh.calyces) <= 13, [c["name"] for c in mesh.calyces]
     assert len({c["name"] for c in mesh.calyces}) == len(mesh.calyces)
+    # two of its branches run inside the dilated lower pelvis and own 2-3 voxels: no calyx
+    # without a wall of its own is kept
+    assert min(c["n_vertices"] for c in mesh.calyces) >= 50, \
+        [(c["name"], c["n_vertices"]) for c in mesh.calyces]
     assert (out / "qa.png").stat().st_size > 10_000

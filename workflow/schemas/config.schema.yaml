@@ -292,7 +292,7 @@ properties:
             description: >-
               How the lumen's centreline is traced: teasar (kimimaro's TEASAR, GPL-3.0) or
               thinning (scikit-image's 3-D thinning, BSD). On the real dilated phantom
-              segmentation tried, thinning found 5 calyces and TEASAR 12; on generated
+              segmentation tried, thinning found 5 calyces and TEASAR 10; on generated
               anatomies both were right (environment-notes.md).
             type: string
             enum: [teasar, thinning]
@@ -317,8 +317,8 @@ properties:
               The constant part of TEASAR's invalidation radius, mm. The radius is the
               distance to the nearest wall, which in a flat, dilated lumen is half its
               thickness; this keeps such a lumen from growing parallel branches (the real
-              dilated phantom segmentation tried: 98 terminal branches at 2 mm, 17 at 6 mm, 11
-              or 12 calyces for 5-8 mm; generated anatomies were the same for 2-6 mm).
+              dilated phantom segmentation tried: 77 terminal branches at 2 mm, 17 at 6 mm, 10
+              to 12 calyces for 5-8 mm; generated anatomies were the same for 2-6 mm).
             type: number
             minimum: 0
             default: 6.0
@@ -330,6 +330,14 @@ properties:
             type: number
             minimum: 0
             default: 5.0
+          min_calyx_ml:
+            description: >-
+              A calyx must own at least this much lumen (mL) once every voxel has taken its
+              nearest branch along the lumen; a branch running inside a wider lumen owns
+              almost none and is given back to the pelvis.
+            type: number
+            minimum: 0
+            default: 0.02
           root_mm:
             description: >-
               The ureter's free end, [x, y, z] RAS mm, where the centreline tree is rooted;
