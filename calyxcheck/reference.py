@@ -24,6 +24,18 @@ from .registration import RegistrationError, register_to_mesh, similarity_parts
 
 log = logging.getLogger(__name__)
 
+# The register stage's own settings (config block ``register``), besides those of the global
+# similarity (:data:`calyxcheck.registration.DEFAULT_CONF`) and ``manual``; units and meaning
+# in workflow/schemas/config.schema.yaml, which must give the same defaults (tests/test_workflow)
+STAGE_CONF = {
+    "piecewise": True,                  # correct the model piece by piece (calyxcheck/refine.py)
+    "piecewise_options": {},            # overrides of calyxcheck.refine.DEFAULT_CONF
+    "max_inconsistent_fraction": 0.3,   # refuse above this share of points off their images
+    "max_em_error_mm": 3.0,             # refuse above this mean camera-to-EM distance (mm)
+    "max_em_outlier_fraction": 0.02,    # ... or above this share of cameras > 3 mm off
+    "remap_attempts": 2,                # map the database again this often where refused
+}
+
 
 def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """CT mesh PLY -> vertices (n, 3) mm, faces (m, 3); vertex order kept (labels index it)."""
@@ -99,7 +111,7 @@ def register_main(sfm_dir: str, mesh_ply: str, out_json: str, out_model: str, co
     import pycolmap
 
     conf = dict(conf)
-    attempts = int(conf.pop("remap_attempts", 2))
+    attempts = int(conf.pop("remap_attempts", STAGE_CONF["remap_attempts"]))
     try:
         rec, result = _register_any_start(lambda: pycolmap.Reconstruction(sfm_dir), sfm_dir,
                                           mesh_ply, conf, manual, keyframes, em_tracks)
@@ -183,7 +195,7 @@ def _register_any_start(load, sfm_dir: str, mesh_ply: str, conf: dict, manual: d
     try:
         return _register_model(load(), sfm_dir, mesh_ply, conf, manual, keyframes, em_tracks)
     except RegistrationError as first:
-        if manual or keyframes is None or not conf.get("piecewise", True):
+        if manual or keyframes is None or not conf.get("piecewise", STAGE_CONF["piecewise"]):
             raise
         log.warning("%s\n-> registering from the model's longest run instead", first)
         try:
@@ -234,11 +246,13 @@ def _register_model(rec, sfm_dir: str, mesh_ply: str, conf: dict, manual: dict |
     from .registration import DEFAULT_CONF as REG_DEFAULTS
 
     conf = dict(conf)
-    piecewise = bool(conf.pop("piecewise", True)) and keyframes is not None
+    piecewise = bool(conf.pop("piecewise", STAGE_CONF["piecewise"])) and keyframes is not None
     piecewise_conf = conf.pop("piecewise_options", None) or {}
-    max_inconsistent = float(conf.pop("max_inconsistent_fraction", 0.3))
-    max_em_mm = float(conf.pop("max_em_error_mm", 3.0))
-    max_em_outliers = float(conf.pop("max_em_outlier_fraction", 0.02))
+    max_inconsistent = float(conf.pop("max_inconsistent_fraction",
+                                      STAGE_CONF["max_inconsistent_fraction"]))
+    max_em_mm = float(conf.pop("max_em_error_mm", STAGE_CONF["max_em_error_mm"]))
+    max_em_outliers = float(conf.pop("max_em_outlier_fraction",
+                                      STAGE_CONF["max_em_outlier_fraction"]))
     pts = model_points(rec)
     verts, faces = load_mesh(mesh_ply)
     initial = landmarks = None

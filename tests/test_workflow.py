@@ -154,18 +154,52 @@ def test_calyx_table_auto_and_surface_space_pass_through(tmp_path):
         load(tmp_path)
 
 
-def test_mesh_schema_defaults_are_the_stages_defaults():
-    from calyxcheck import calyxlabels, segmentation
+def _stage_defaults():
+    """Each config block -> the defaults its stage reads, and the keys a rule sets itself."""
+    from calyxcheck import (calyxlabels, cohort, frames, localization, reconstruction, reference,
+                            registration, segmentation, thresholds, visibility, visitation)
 
-    schema = yaml.safe_load((SCHEMAS / "config.schema.yaml").read_text())["properties"]["mesh"]["properties"]
-    assert set(schema) == set(segmentation.default_conf)
-    for key, sub in schema.items():
-        if key != "calyx_labels":
-            assert sub["default"] == segmentation.default_conf[key], key
-    labels = schema["calyx_labels"]["properties"]
-    assert set(labels) == set(calyxlabels.default_conf)
-    for key, sub in labels.items():
-        assert sub["default"] == calyxlabels.default_conf[key], key
+    return {
+        "frames": (frames.default_conf, set()),
+        "mesh": ({**segmentation.default_conf, "calyx_labels": calyxlabels.default_conf}, set()),
+        # num_threads: the rule gives Snakemake's threads
+        "reconstruct": (reconstruction.DEFAULT_CONF, {"num_threads"}),
+        "register": ({**registration.DEFAULT_CONF, **reference.STAGE_CONF}, set()),
+        "localize": (localization.DEFAULT_CONF, set()),
+        "visibility": (visibility.DEFAULT_CONF, set()),
+        "visitation": (visitation.DEFAULT_CONF, set()),
+        "thresholds": (thresholds.DEFAULT_CONF, set()),
+        "cohort": (cohort.DEFAULT_CONF, set()),
+    }
+
+
+@pytest.mark.parametrize("block", sorted(_stage_defaults()))
+def test_schema_defaults_are_the_stages_defaults(block):
+    """Both ways: every setting a stage reads can be set in the config block of the same name
+    (or is set by its rule), every key there is one the stage reads, and the schema's default
+    is the stage's. A sub-block described by properties is compared key by key; the feature
+    overrides (``$defs/features``) default to each stage's own settings, so only their keys
+    are compared."""
+    from calyxcheck import features
+
+    stage, by_rule = _stage_defaults()[block]
+    schema = yaml.safe_load((SCHEMAS / "config.schema.yaml").read_text())
+    props = schema["properties"][block]["properties"]
+    if block == "register":
+        props = {k: v for k, v in props.items() if k != "manual"}   # per phantom, not a default
+    assert set(props) == set(stage) - by_rule, (
+        f"only in the schema: {sorted(set(props) - set(stage))}; "
+        f"only in the stage: {sorted(set(stage) - by_rule - set(props))}")
+    for key, sub in props.items():
+        if sub.get("$ref") == "#/$defs/features":
+            assert set(schema["$defs"]["features"]["properties"]) == set(features.DEFAULT_CONF)
+            assert sub["default"] == stage[key], key
+        elif "properties" in sub:
+            assert set(sub["properties"]) == set(stage[key]), key
+            for k2, s2 in sub["properties"].items():
+                assert s2["default"] == stage[key][k2], f"{key}.{k2}"
+        else:
+            assert sub["default"] == stage[key], key
 
 
 def test_load_samples_without_em_column(tmp_path):
@@ -296,25 +330,6 @@ def test_config_schema_defaults():
                 {"calibration": {"scopes": {"a/b": "x"}}}):
         with pytest.raises(Exception):
             validate({**config, **bad}, str(SCHEMAS / "config.schema.yaml"))
-
-
-@pytest.mark.parametrize("block, module, code_only", [
-    ("reconstruct", "reconstruction", {"num_threads"}),   # the rule's threads
-    ("localize", "localization", set()),
-    ("visibility", "visibility", set()),
-    ("visitation", "visitation", set()),
-])
-def test_schema_defaults_are_the_stages_defaults(block, module, code_only):
-    """Both ways: every setting of the stage's DEFAULT_CONF can be set from the config, and the
-    schema's default for it is the stage's. (register: open, 19 of its settings are code-only.)"""
-    import importlib
-
-    defaults = importlib.import_module(f"calyxcheck.{module}").DEFAULT_CONF
-    schema = yaml.safe_load((SCHEMAS / "config.schema.yaml").read_text())["properties"][block]["properties"]
-    assert set(defaults) - code_only == set(schema), (set(defaults) ^ set(schema)) - code_only
-    for key, sub in schema.items():
-        if "default" in sub and not isinstance(defaults[key], dict):
-            assert sub["default"] == defaults[key], (key, sub["default"], defaults[key])
 
 
 def test_every_schema_property_is_described():

@@ -712,6 +712,123 @@ properties:
         description: Add FPFH + RANSAC global registrations to the rotation hypotheses.
         type: boolean
         default: true
+      sor_neighbors:
+        description: >-
+          Statistical outlier removal of the SfM cloud before registration: the neighbours
+          each point's mean distance is taken over.
+        type: integer
+        minimum: 1
+        default: 20
+      sor_std_ratio:
+        description: >-
+          ... and the cut: points whose mean neighbour distance is more than this many
+          standard deviations above the mean are dropped.
+        type: number
+        exclusiveMinimum: 0
+        default: 2.0
+      n_scale_trials:
+        description: >-
+          First-guess scales (from the clouds' extents) tried per rotation hypothesis; odd, so
+          the guess itself is one of them.
+        type: integer
+        minimum: 1
+        default: 3
+      scale_trial_ratio:
+        description: The extreme trial scales are the first guess times and over this factor.
+        type: number
+        minimum: 1
+        default: 1.25
+      roll_step_deg:
+        description: >-
+          Rotation hypotheses, besides the 24 that map principal axes onto principal axes:
+          rolls about the long principal axis at this step (degrees), for both of its
+          directions.
+        type: number
+        exclusiveMinimum: 0
+        default: 30.0
+      fallback_grid:
+        description: >-
+          When neither the principal-axis nor the FPFH hypotheses give a confident fit, also
+          try 60 rotations evenly spread over the sphere.
+        type: boolean
+        default: true
+      confident_fitness:
+        description: >-
+          A fit is confident when it passes the checks above and at least this fraction of
+          the SfM points lies within inlier_mm of the wall.
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.85
+      fpfh_voxel_mm:
+        description: Voxel (mm, after the first-guess scaling) of the clouds FPFH is computed on.
+        type: number
+        exclusiveMinimum: 0
+        default: 2.0
+      ransac_iterations:
+        description: RANSAC iterations of the FPFH feature-matching registration.
+        type: integer
+        minimum: 1
+        default: 100000
+      voxel_mm:
+        description: >-
+          Voxel (mm) the SfM cloud is thinned to for the final ICP and the score that picks
+          the best hypothesis; coarser thinning over-weights the noise tails and shrinks the
+          scale.
+        type: number
+        exclusiveMinimum: 0
+        default: 0.5
+      coarse_voxel_mm:
+        description: Voxel (mm) the SfM cloud is thinned to for screening the hypotheses.
+        type: number
+        exclusiveMinimum: 0
+        default: 2.5
+      target_spacing_mm:
+        description: Spacing (mm) of the points sampled on the CT wall that ICP matches against.
+        type: number
+        exclusiveMinimum: 0
+        default: 0.4
+      icp_distances_mm:
+        description: Coarse-to-fine ICP correspondence cut-offs (mm), one ICP run each.
+        type: array
+        minItems: 1
+        items: {type: number, exclusiveMinimum: 0}
+        default: [8.0, 4.0, 2.0, 1.0]
+      icp_iterations:
+        description: ICP iterations per cut-off, at most.
+        type: integer
+        minimum: 1
+        default: 30
+      icp_tolerance:
+        description: >-
+          ... stopping earlier when the fit and its RMSE change by less than this (relative).
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0e-6
+      max_scale_change:
+        description: >-
+          ICP may change the scale by at most this factor from the trial scale it started at;
+          a hypothesis that goes further is dropped.
+        type: number
+        minimum: 1
+        default: 1.6
+      n_refine:
+        description: The best screened hypotheses refined at full resolution.
+        type: integer
+        minimum: 1
+        default: 3
+      outside_margin_mm:
+        description: A point this far (mm) outside the CT wall counts as clearly outside.
+        type: number
+        minimum: 0
+        default: 1.5
+      outside_weight_mm:
+        description: >-
+          The hypotheses' score is the points' median distance to the wall (mm, lower is
+          better) plus this many mm per unit fraction of points clearly outside.
+        type: number
+        minimum: 0
+        default: 10.0
       piecewise:
         description: >-
           After the global similarity, correct the model piece by piece against the CT wall
