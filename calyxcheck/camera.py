@@ -176,6 +176,18 @@ class Camera:
         r = self.mask_radius if self.mask_radius > 0 else np.inf
         return (u - self.cx) ** 2 + (v - self.cy) ** 2 <= r * r
 
+    def check_mask(self, mask: np.ndarray | None) -> np.ndarray:
+        """A field-stop mask for this camera's images: ``mask`` (height, width) as bool, or
+        :meth:`field_mask` when it is None. Raises ValueError when its shape is not the
+        image's."""
+        if mask is None:
+            return self.field_mask()
+        mask = np.asarray(mask)
+        if mask.shape != (self.height, self.width):
+            raise ValueError(f"mask of shape {mask.shape} does not match the camera's image "
+                             f"size ({self.height}, {self.width})")
+        return mask.astype(bool)
+
 
 # ---------------------------------------------------------------------- working images
 def working_camera(camera: Camera, frames_meta: dict, name: str = "the calibration",

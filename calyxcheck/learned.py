@@ -159,9 +159,13 @@ def cuda_available() -> bool:
     return bool(torch.cuda.is_available())
 
 
-def select_device(device: str = "auto") -> torch.device:
+def select_device(device: str = "auto",
+                  unavailable: type[Exception] | None = None) -> torch.device:
     """``"auto"`` -> CUDA when available, else CPU; ``"cpu"``, ``"cuda"``, ``"cuda:N"`` as
-    given. Asking for CUDA without it raises :class:`LearnedFeaturesUnavailable`."""
+    given. Asking for CUDA without it raises ``unavailable`` (default
+    :class:`LearnedFeaturesUnavailable`; the caller's own "cannot run here" error); an unknown
+    device string raises ValueError."""
+    unavailable = unavailable or LearnedFeaturesUnavailable
     if device == "auto":
         return torch.device("cuda" if cuda_available() else "cpu")
     try:
@@ -170,11 +174,11 @@ def select_device(device: str = "auto") -> torch.device:
         raise ValueError(f"unknown torch device {device!r}") from exc
     if dev.type == "cuda":
         if not cuda_available():
-            raise LearnedFeaturesUnavailable(
+            raise unavailable(
                 f"device {device!r} asked for, but torch {torch.__version__} sees no CUDA device "
                 "(CPU-only build or no GPU); use device 'cpu' or 'auto'")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise LearnedFeaturesUnavailable(
+            raise unavailable(
                 f"device {device!r} asked for, but only {torch.cuda.device_count()} CUDA "
                 "device(s) are visible")
     elif dev.type != "cpu":

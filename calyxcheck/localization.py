@@ -83,6 +83,7 @@ from .features import make_conf as feature_conf
 from .frames import frames_metadata
 from .io import atomic_write_parquet, merge_conf
 from .retrieval import Vocabulary, top_k
+from .tables import POSES_SCHEMA, QT_COLUMNS
 from .threads import ordered_map, own_threads_only
 
 __all__ = [
@@ -162,15 +163,6 @@ _ESSENTIAL_METHODS = {"magsac": cv2.USAC_MAGSAC, "fast": cv2.USAC_FAST,
 REASONS = ("blurred", "too_few_features", "no_retrieval_match", "pnp_failed", "too_few_inliers",
            "outside_mesh", "too_fast", "isolated")
 
-POSES_SCHEMA = pa.schema([
-    ("frame", pa.int64()), ("t_s", pa.float64()), ("localized", pa.bool_()),
-    ("reason", pa.string()),
-    ("qw", pa.float64()), ("qx", pa.float64()), ("qy", pa.float64()), ("qz", pa.float64()),
-    ("tx", pa.float64()), ("ty", pa.float64()), ("tz", pa.float64()),
-    ("n_inliers", pa.int32()), ("interpolated", pa.bool_()),
-])
-
-_QT = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
 _META_KEY = b"localization"
 
 InsideFn = Callable[[np.ndarray], np.ndarray]
@@ -186,7 +178,7 @@ def make_conf(conf: dict | None) -> dict:
 
 
 # ---------------------------------------------------------------------- the reference
-def _open_database_readonly(database: Path):
+def open_database_readonly(database: Path):
     """A COLMAP database opened read-only with sqlite3 (the file is never written).
 
     Returns ``(ids, read_keypoints, read_descriptors, close)``: image name -> image_id, and
@@ -374,7 +366,7 @@ class ReferenceIndex:
 
         # read-only, straight from SQLite: pycolmap's Database.open writes to the file, and a
         # new mtime on database.db would make Snakemake rerun every other localization
-        db_ids, read_keypoints, read_descriptors, close = _open_database_readonly(database)
+        db_ids, read_keypoints, read_descriptors, close = open_database_readonly(database)
         try:
             keypoints, descriptors, point3D_ids = [], [], []
             for img in images:
@@ -571,7 +563,7 @@ def filter_poses(table: pa.Table, inside: InsideFn | None = None, max_speed_mm_s
     for i in order:
         if not cols["localized"][i] or cols["interpolated"][i]:
             continue
-        R, t = qt_to_pose(np.array([cols[k][i] for k in _QT]))
+        R, t = qt_to_pose(np.array([cols[k][i] for k in QT_COLUMNS]))
         c = camera_center(R[0], t[0])
         reason = None
         if outside_mesh(c, inside)[0]:
@@ -607,7 +599,7 @@ def reject_islands(table: pa.Table, jump_mm: float = 10.0, min_poses: int = 4) -
                    np.int64)
     if min_poses <= 1 or len(acc) < 3:
         return _table(cols, table.schema.metadata)
-    centres = camera_center(*qt_to_pose(np.stack([[cols[k][i] for k in _QT] for i in acc])))
+    centres = camera_center(*qt_to_pose(np.stack([[cols[k][i] for k in QT_COLUMNS] for i in acc])))
     cut = np.flatnonzero(np.linalg.norm(np.diff(centres, axis=0), axis=1) > jump_mm) + 1
     bounds = np.r_[0, cut, len(acc)]
     n = 0
@@ -1102,7 +1094,7 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
             rows["localized"].append(res.reason is None)
             rows["reason"].append(res.reason)
             qt = pose_to_qt(res.R, res.t)[0] if res.reason is None else np.full(7, np.nan)
-            for name, v in zip(_QT, qt):
+            for name, v in zip(QT_COLUMNS, qt):
                 rows[name].append(float(v))
             rows["n_inliers"].append(int(res.n_inliers))
             rows["interpolated"].append(False)
@@ -1162,8 +1154,8 @@ def bridge_gaps(table: pa.Table, max_gap_s: float = 0.5, max_speed_mm_s: float =
         dt = t[b] - t[a]
         if not 0 < dt < max_gap_s:
             continue
-        Ra, ta = qt_to_pose(np.array([cols[k][a] for k in _QT]))
-        Rb, tb = qt_to_pose(np.array([cols[k][b] for k in _QT]))
+        Ra, ta = qt_to_pose(np.array([cols[k][a] for k in QT_COLUMNS]))
+        Rb, tb = qt_to_pose(np.array([cols[k][b] for k in QT_COLUMNS]))
         ca, cb = camera_center(Ra[0], ta[0]), camera_center(Rb[0], tb[0])
         if np.linalg.norm(cb - ca) > speed_limit_mm(dt, max_speed_mm_s, floor_mm):
             continue
@@ -1174,7 +1166,7 @@ def bridge_gaps(table: pa.Table, max_gap_s: float = 0.5, max_speed_mm_s: float =
         R = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([Ra[0], Rb[0]])))(s).as_matrix()
         qt = pose_to_qt(R, -np.einsum("nij,nj->ni", R, centres))
         for row, v in zip(between, qt):
-            for name, x in zip(_QT, v):
+            for name, x in zip(QT_COLUMNS, v):
                 cols[name][row] = x
             cols["localized"][row] = True
             cols["interpolated"][row] = True
@@ -1232,7 +1224,7 @@ def _columns(table: pa.Table) -> dict[str, np.ndarray]:
         c = table[f.name]
         if f.name == "reason":
             cols[f.name] = np.array(c.to_pylist(), dtype=object)
-        elif f.name in _QT:
+        elif f.name in QT_COLUMNS:
             cols[f.name] = c.to_numpy(zero_copy_only=False).astype(np.float64).copy()
         else:
             cols[f.name] = c.to_numpy(zero_copy_only=False).copy()
@@ -1252,7 +1244,7 @@ def _table(cols: dict[str, np.ndarray], metadata: dict | None) -> pa.Table:
 def _reject(cols: dict[str, np.ndarray], i: int, reason: str) -> None:
     cols["localized"][i] = False
     cols["reason"][i] = reason
-    for name in _QT:
+    for name in QT_COLUMNS:
         cols[name][i] = np.nan
 
 

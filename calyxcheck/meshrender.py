@@ -27,15 +27,8 @@ import numpy as np
 
 from .camera import Camera
 from .io import atomic_write_image
-from .visibility import (
-    MeshIndex,
-    _check_mask,
-    _read_parquet,
-    _require_columns,
-    load_camera_and_mask,
-    localized_poses,
-    read_poses,
-)
+from .tables import localized_poses, read_parquet, read_poses, require_columns
+from .visibility import MeshIndex, load_camera_and_mask
 
 __all__ = [
     "CALYX_PALETTE",
@@ -113,7 +106,7 @@ def render_mesh(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray,
     (height, width, 3) uint8
         BGR image.
     """
-    mask = _check_mask(camera, mask)
+    mask = camera.check_mask(mask)
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     uv, rays_cam, _ = index._grid_rays(camera, 1, mask)        # every mask pixel, cached
@@ -243,8 +236,8 @@ def qa_main(poses_parquet: str | os.PathLike, frames_parquet: str | os.PathLike,
     """
     poses = read_poses(poses_parquet)
     frames_parquet, image_dir, out_dir = Path(frames_parquet), Path(image_dir), Path(out_dir)
-    frames = _read_parquet(frames_parquet, "frame table")
-    _require_columns(frames, ["frame", "file"], frames_parquet)
+    frames = read_parquet(frames_parquet, "frame table")
+    require_columns(frames, ["frame", "file"], frames_parquet)
     files = dict(zip(frames["frame"].to_pylist(), frames["file"].to_pylist()))
     index = MeshIndex(ply_path, vertex_labels_path, calyces_path)
     camera, mask = load_camera_and_mask(intrinsics_json, mask_png, frames_parquet)

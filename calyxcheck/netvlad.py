@@ -57,7 +57,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .learned import per_image_masks, torch_threads
+from .learned import per_image_masks, select_device, torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -234,32 +234,6 @@ class NetVLAD(nn.Module):
         return v
 
 
-# ------------------------------------------------------------------------------ devices
-def _select_device(device: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else CPU; ``"cpu"``, ``"cuda"``, ``"cuda:N"`` as given.
-
-    Raises :class:`NetVLADUnavailable` for a CUDA device that is not there and ValueError for an
-    unknown device string.
-    """
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except RuntimeError as exc:
-        raise ValueError(f"unknown torch device {device!r}") from exc
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise NetVLADUnavailable(
-                f"device {device!r} asked for, but torch {torch.__version__} sees no CUDA device; "
-                "use device 'cpu' or 'auto'")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise NetVLADUnavailable(f"device {device!r} asked for, but only "
-                                     f"{torch.cuda.device_count()} CUDA device(s) are visible")
-    elif dev.type != "cpu":
-        raise ValueError(f"device {device!r} is not supported (use 'auto', 'cpu' or 'cuda')")
-    return dev
-
-
 # ------------------------------------------------------------------------------ checkpoints
 def _read_checkpoint(path: Path) -> object:
     """``torch.load`` restricted to tensors, plain containers and :data:`_SAFE_GLOBALS`."""
@@ -352,7 +326,7 @@ def load_netvlad(path: str | os.PathLike, device: str = "auto") -> NetVLAD:
         names the file.
     """
     path = Path(path)
-    dev = _select_device(device)
+    dev = select_device(device, NetVLADUnavailable)
     raw = _read_checkpoint(path)
     state = _state_dict_of(raw, path)
 
@@ -526,7 +500,7 @@ class NetVLADDescriptor:
         if int(num_threads) < 0:
             raise ValueError(f"num_threads must be >= 0, not {num_threads}")
         self.path = Path(path)
-        self.device = _select_device(device)
+        self.device = select_device(device, NetVLADUnavailable)
         self.resize_px = None if resize_px is None else int(resize_px)
         self.batch_size = int(batch_size)
         self.num_threads = int(num_threads)

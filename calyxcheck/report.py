@@ -65,14 +65,14 @@ import pyarrow as pa
 from .camera import Camera, camera_center, look_at
 from .io import atomic_path, atomic_write_image
 from .meshrender import calyx_colors, render_mesh
-from .visibility import (
-    MeshIndex,
-    _read_parquet,
-    _require_columns,
+from .tables import (
     check_poses,
     localized_poses,
+    read_parquet,
     read_poses,
+    require_columns,
 )
+from .visibility import MeshIndex
 from .visitation import DEFAULT_CONF as VISITATION_DEFAULTS
 from .visitation import frame_interval_s
 
@@ -146,7 +146,7 @@ def calyx_states(visitation: pa.Table) -> dict[int, str]:
     Parameters
     ----------
     visitation : pyarrow.Table
-        ``visitation/{video}.parquet`` (:data:`calyxcheck.visitation.VISITATION_SCHEMA`):
+        ``visitation/{video}.parquet`` (:data:`calyxcheck.tables.VISITATION_SCHEMA`):
         columns ``calyx_id``, ``score`` (0..1), ``n_frames_in_view`` and ``visited`` are used;
         the score threshold ``vs_thd`` is read from the schema metadata ``conf`` (default
         :data:`calyxcheck.visitation.DEFAULT_CONF`).
@@ -159,7 +159,7 @@ def calyx_states(visitation: pa.Table) -> dict[int, str]:
         seen well but too briefly for the dwell rule) or ``"missed"`` (neither), in the
         table's row order.
     """
-    _require_columns(visitation, ["calyx_id", "score", "n_frames_in_view", "visited"],
+    require_columns(visitation, ["calyx_id", "score", "n_frames_in_view", "visited"],
                      "visitation table")
     vs_thd = float(_conf(visitation)["vs_thd"])
     ids = visitation["calyx_id"].to_pylist()
@@ -475,7 +475,7 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
     if set(states) != set(ids):
         raise ValueError(f"the visitation table's calyces {sorted(states)} are not the mesh's "
                          f"{sorted(ids)}: they come from different phantoms")
-    _require_columns(visibility, ["frame", "calyx_id", "n_seen"], "visibility table")
+    require_columns(visibility, ["frame", "calyx_id", "n_seen"], "visibility table")
     conf = _conf(visitation)
     share_thd = float(conf["min_view_share"])
     names = dict(zip(ids, index.calyx_names))
@@ -710,8 +710,8 @@ def report_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.P
         ``out_png``.
     """
     poses = read_poses(poses_parquet)
-    visitation = _read_parquet(Path(visitation_parquet), "visitation table")
-    visibility = _read_parquet(Path(visibility_parquet), "visibility table")
+    visitation = read_parquet(Path(visitation_parquet), "visitation table")
+    visibility = read_parquet(Path(visibility_parquet), "visibility table")
     index = MeshIndex(ply_path, labels_parquet, calyces_parquet)
     states = calyx_states(visitation)
     k = sum(1 for s in states.values() if s == "visited")

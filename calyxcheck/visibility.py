@@ -62,8 +62,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from .camera import Camera, camera_center, qt_to_pose
+from .camera import Camera, camera_center
 from .io import atomic_write_parquet, merge_conf
+from .tables import (
+    POSES_COLUMNS,
+    VISIBILITY_SCHEMA,
+    check_poses,
+    localized_poses,
+    read_parquet,
+    read_poses,
+    require_columns,
+)
 
 __all__ = [
     "DEFAULT_CONF",
@@ -94,44 +103,11 @@ DEFAULT_CONF = {
     "min_surround_share": 0.4,
 }
 
-# Column -> arrow type of the poses contract (stage 'localize').
-POSES_COLUMNS = {
-    "frame": pa.int64(), "t_s": pa.float64(), "localized": pa.bool_(), "reason": pa.string(),
-    "qw": pa.float64(), "qx": pa.float64(), "qy": pa.float64(), "qz": pa.float64(),
-    "tx": pa.float64(), "ty": pa.float64(), "tz": pa.float64(),
-    "n_inliers": pa.int32(), "interpolated": pa.bool_(),
-}
-_QT = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"]
-
-VISIBILITY_SCHEMA = pa.schema([
-    ("frame", pa.int64()), ("t_s", pa.float64()), ("calyx_id", pa.int32()),
-    ("n_seen", pa.int32()), ("vertices", pa.list_(pa.int32())), ("interpolated", pa.bool_()),
-    ("camera_inside", pa.bool_()),
-])
-
 # Fixed, non-axis-aligned directions of the inside test (a marching-cubes mesh has many faces
 # parallel to the axes, where a ray could graze an edge).
 _INSIDE_DIRS = np.array([[0.5773, 0.5774, 0.5773], [-0.6312, 0.2931, 0.7181],
                          [0.1838, -0.8660, -0.4650]])
 _INSIDE_DIRS = _INSIDE_DIRS / np.linalg.norm(_INSIDE_DIRS, axis=1, keepdims=True)
-
-
-def _read_parquet(path: Path, what: str) -> pa.Table:
-    import pyarrow.parquet as pq
-
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: {what} not found")
-    try:
-        return pq.read_table(path)
-    except Exception as e:  # pyarrow raises ArrowInvalid, OSError ... for damaged files
-        raise ValueError(f"{path}: cannot read the {what} (not a parquet file?): {e}") from e
-
-
-def _require_columns(table: pa.Table, columns, name) -> None:
-    missing = [c for c in columns if c not in table.column_names]
-    if missing:
-        raise ValueError(f"{name}: missing column(s) {', '.join(missing)} "
-                         f"(has: {', '.join(table.column_names)})")
 
 
 # ----------------------------------------------------------------------------- the mesh
@@ -176,10 +152,10 @@ class MeshIndex:
             raise ValueError(f"{self.ply_path}: cannot read the CT mesh: {e}") from e
         if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
             raise ValueError(f"{self.ply_path}: not a triangle mesh (no faces)")
-        labels = _read_parquet(self.vertex_labels_path, "vertex label table")
-        _require_columns(labels, ["vertex", "calyx_id"], self.vertex_labels_path)
-        calyces = _read_parquet(self.calyces_path, "calyx table")
-        _require_columns(calyces, ["calyx_id", "name", "n_vertices"], self.calyces_path)
+        labels = read_parquet(self.vertex_labels_path, "vertex label table")
+        require_columns(labels, ["vertex", "calyx_id"], self.vertex_labels_path)
+        calyces = read_parquet(self.calyces_path, "calyx table")
+        require_columns(calyces, ["calyx_id", "name", "n_vertices"], self.calyces_path)
         vertex = labels["vertex"].to_numpy()
         n = len(mesh.vertices)
         if len(vertex) != n or not np.array_equal(vertex, np.arange(n)):
@@ -388,7 +364,7 @@ class MeshIndex:
         depth_mm : (k,) float64
             Distance along the ray from the camera centre to the hit, mm; ``inf`` on a miss.
         """
-        mask = _check_mask(camera, mask)
+        mask = camera.check_mask(mask)
         _, rays_cam, _ = self._grid_rays(camera, grid_step_px, mask)
         face, _, depth, dirs = self._cast(camera, R, t, rays_cam)
         origin = camera_center(np.asarray(R, float), np.asarray(t, float))
@@ -400,16 +376,6 @@ class MeshIndex:
         dirs = rays_cam @ R  # R^T d per row: camera -> CT directions
         face, bary, dist = self.intersect(camera_center(R, np.asarray(t, np.float64)), dirs)
         return face, bary, dist, dirs
-
-
-def _check_mask(camera: Camera, mask: np.ndarray | None) -> np.ndarray:
-    if mask is None:
-        return camera.field_mask()
-    mask = np.asarray(mask)
-    if mask.shape != (camera.height, camera.width):
-        raise ValueError(f"mask of shape {mask.shape} does not match the camera's image size "
-                         f"({camera.height}, {camera.width})")
-    return mask.astype(bool)
 
 
 def grid_pixels(mask: np.ndarray, grid_step_px: int) -> np.ndarray:
@@ -467,7 +433,7 @@ def seen_vertices(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray
     """
     if mark not in ("triangle", "nearest"):
         raise ValueError(f"mark must be 'triangle' or 'nearest', got {mark!r}")
-    mask = _check_mask(camera, mask)
+    mask = camera.check_mask(mask)
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
     _, rays_cam, min_cos = index._grid_rays(camera, grid_step_px, mask)
@@ -496,81 +462,6 @@ def seen_vertices(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray
     return cand[keep].astype(np.int64)
 
 
-# ----------------------------------------------------------------------------- poses
-def check_poses(table: pa.Table, name: str | os.PathLike = "poses table") -> pa.Table:
-    """Check a poses table against the 'localize' contract (:data:`POSES_COLUMNS`).
-
-    Returns the table with its columns cast to the contract's types.
-
-    Raises
-    ------
-    ValueError
-        A column is missing or of an incompatible type, frames repeat, or a localized frame
-        has no finite pose; the message names ``name`` and the column.
-    """
-    _require_columns(table, POSES_COLUMNS, name)
-    cols = {}
-    for col, typ in POSES_COLUMNS.items():
-        arr = table[col]
-        if arr.type != typ:
-            try:
-                arr = arr.cast(typ)
-            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
-                raise ValueError(f"{name}: column {col!r} has type {table[col].type}, expected "
-                                 f"{typ}: {e}") from None
-        cols[col] = arr
-    out = pa.table(cols)
-    frame = out["frame"].to_numpy(zero_copy_only=False)
-    if out["frame"].null_count or len(np.unique(frame)) != len(frame):
-        raise ValueError(f"{name}: column 'frame' must be unique and not null")
-    t_s = out["t_s"].to_numpy(zero_copy_only=False)
-    if out["t_s"].null_count or not np.isfinite(t_s).all():
-        raise ValueError(f"{name}: column 't_s' has null or non-finite values")
-    loc = out["localized"].fill_null(False).to_numpy(zero_copy_only=False)
-    if loc.any():
-        qt = np.stack([out[c].to_numpy(zero_copy_only=False).astype(np.float64)
-                       for c in _QT], axis=1)[loc]
-        bad = ~np.isfinite(qt).all(axis=1) | (np.linalg.norm(qt[:, :4], axis=1) < 1e-6)
-        if bad.any():
-            raise ValueError(f"{name}: {int(bad.sum())} localized frame(s) (first: frame "
-                             f"{int(frame[loc][bad][0])}) have a null, NaN or zero pose in "
-                             f"columns {', '.join(_QT)}")
-    return out
-
-
-def read_poses(path: str | os.PathLike) -> pa.Table:
-    """Read and check a poses parquet (:func:`check_poses`); errors name the file."""
-    path = Path(path)
-    return check_poses(_read_parquet(path, "poses table"), path)
-
-
-def localized_poses(poses: pa.Table):
-    """The localized frames of a checked poses table.
-
-    Returns
-    -------
-    frame : (n,) int64
-    t_s : (n,) float64
-    R : (n, 3, 3) float64
-        Camera-from-CT rotations.
-    t : (n, 3) float64
-        Camera-from-CT translations, mm.
-    interpolated : (n,) bool
-    """
-    loc = poses["localized"].fill_null(False).to_numpy(zero_copy_only=False)
-    frame = poses["frame"].to_numpy(zero_copy_only=False)[loc]
-    t_s = poses["t_s"].to_numpy(zero_copy_only=False)[loc]
-    interp = poses["interpolated"].fill_null(False).to_numpy(zero_copy_only=False)[loc]
-    if not loc.any():
-        return frame, t_s, np.zeros((0, 3, 3)), np.zeros((0, 3)), interp
-    qt = np.stack([poses[c].to_numpy(zero_copy_only=False).astype(np.float64)
-                   for c in _QT], axis=1)[loc]
-    qt[:, :4] /= np.linalg.norm(qt[:, :4], axis=1, keepdims=True)
-    R, t = qt_to_pose(qt)
-    order = np.argsort(frame, kind="stable")
-    return frame[order], t_s[order], R[order], t[order], interp[order]
-
-
 # ----------------------------------------------------------------------------- the stage
 def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
                      poses: pa.Table, conf: dict | None = None) -> pa.Table:
@@ -595,7 +486,7 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
     """
     conf = merge_conf(DEFAULT_CONF, conf, "visibility")
     poses = check_poses(poses)
-    mask = _check_mask(camera, mask)
+    mask = camera.check_mask(mask)
     frame, t_s, R, t, interp = localized_poses(poses)
     n = len(frame)
     if n == 0:

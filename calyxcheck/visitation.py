@@ -54,7 +54,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from .io import atomic_write_parquet, merge_conf
-from .visibility import VISIBILITY_SCHEMA, _read_parquet, _require_columns, check_poses
+from .tables import (
+    VISIBILITY_SCHEMA,
+    VISITATION_SCHEMA,
+    check_poses,
+    read_parquet,
+    require_columns,
+)
 
 __all__ = [
     "DEFAULT_CONF",
@@ -87,14 +93,6 @@ DEFAULT_CONF = {
     "use_interpolated": True,  # count frames whose pose was interpolated by the localization
 }
 _MODES = ("paper", "dwell", "inside")
-
-VISITATION_SCHEMA = pa.schema([
-    ("video_id", pa.string()), ("calyx_id", pa.int32()), ("calyx_name", pa.string()),
-    ("n_vertices", pa.int64()), ("score", pa.float64()), ("dwell_s", pa.float64()),
-    ("first_seen_s", pa.float64()), ("n_frames_in_view", pa.int32()), ("visited", pa.bool_()),
-    ("inside_s", pa.float64()),
-])
-
 
 def classify(scores, dwell, conf: dict | None = None, inside=None) -> np.ndarray:
     """Visited or missed, from visitation scores, dwell times and times inside.
@@ -149,7 +147,7 @@ def _check_visibility(vis: pa.Table, name) -> pa.Table:
         raise ValueError(f"{name}: no column 'camera_inside': it was written by an older "
                          "version of the visibility stage; run that stage again (remove the "
                          "file, or snakemake --forcerun visibility)")
-    _require_columns(vis, VISIBILITY_SCHEMA.names, name)
+    require_columns(vis, VISIBILITY_SCHEMA.names, name)
     try:
         return pa.table({f.name: vis[f.name].cast(f.type) for f in VISIBILITY_SCHEMA})
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
@@ -164,7 +162,7 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
     Parameters
     ----------
     visibility : pyarrow.Table
-        The video's visibility table (:data:`calyxcheck.visibility.VISIBILITY_SCHEMA`).
+        The video's visibility table (:data:`calyxcheck.tables.VISIBILITY_SCHEMA`).
     poses : pyarrow.Table
         The video's poses table (for the frame interval).
     calyces : pyarrow.Table
@@ -188,7 +186,7 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
              "calyces": "calyx table", **(names or {})}
     visibility = _check_visibility(visibility, names["visibility"])
     poses = check_poses(poses, names["poses"])
-    _require_columns(calyces, ["calyx_id", "name", "n_vertices"], names["calyces"])
+    require_columns(calyces, ["calyx_id", "name", "n_vertices"], names["calyces"])
     ids = calyces["calyx_id"].to_numpy(zero_copy_only=False).astype(np.int32)
     cal_names = [str(s) for s in calyces["name"].to_pylist()]
     n_vert = calyces["n_vertices"].to_numpy(zero_copy_only=False).astype(np.int64)
@@ -290,9 +288,9 @@ def main(visibility_parquet: str | os.PathLike, poses_parquet: str | os.PathLike
         logger.info("vs_thd %.3f from %s", conf["vs_thd"], thresholds_json)
     visibility_parquet, poses_parquet, calyces_parquet = (
         Path(p) for p in (visibility_parquet, poses_parquet, calyces_parquet))
-    vis = _read_parquet(visibility_parquet, "visibility table")
-    poses = _read_parquet(poses_parquet, "poses table")
-    calyces = _read_parquet(calyces_parquet, "calyx table")
+    vis = read_parquet(visibility_parquet, "visibility table")
+    poses = read_parquet(poses_parquet, "poses table")
+    calyces = read_parquet(calyces_parquet, "calyx table")
     table = visitation_table(vis, poses, calyces, video_id, conf,
                              names={"visibility": visibility_parquet, "poses": poses_parquet,
                                     "calyces": calyces_parquet})

@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 
 from calyxcheck.camera import Camera, qt_to_pose
 from calyxcheck.features import Features, decode_descriptors, make_conf, make_matcher
-from calyxcheck.localization import _open_database_readonly
+from calyxcheck.localization import open_database_readonly
 from calyxcheck.reconstruction import make_pairs, match_pairs
 from calyxcheck.retrieval import Vocabulary
 
@@ -39,7 +39,7 @@ from calyxcheck.retrieval import Vocabulary
 def load_features(ref: Path, camera: Camera, ftype: str) -> tuple[list[dict], list[Features]]:
     """Keyframe rows (keyframes.parquet order: reconstruct's order) and their features."""
     rows = pq.read_table(ref / "keyframes.parquet").to_pylist()
-    ids, read_kp, read_desc, close = _open_database_readonly(ref / "database.db")
+    ids, read_kp, read_desc, close = open_database_readonly(ref / "database.db")
     feats = []
     try:
         for r in rows:

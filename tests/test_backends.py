@@ -25,7 +25,7 @@ from calyxcheck.features import (
 )
 from calyxcheck.localization import (
     ReferenceIndex,
-    _open_database_readonly,
+    open_database_readonly,
     localize_video,
 )
 from calyxcheck.reconstruction import match_pairs, reconstruct
@@ -154,7 +154,7 @@ def test_aliked_lightglue_reference_localizes_held_out_frames(world, tmp_path): 
     assert summary["registered_fraction"] >= 0.9, summary
     assert summary["conf"]["features"]["type"] == "aliked"
     ref = tmp_path / "ref"
-    ids, _, read_desc, close = _open_database_readonly(ref / "database.db")
+    ids, _, read_desc, close = open_database_readonly(ref / "database.db")
     assert read_desc(next(iter(ids.values()))).shape[1] == 512    # float32 rows, byte for byte
     close()
 
