@@ -10,6 +10,9 @@ it would start last and the suite would wait for it alone.
 
 from __future__ import annotations
 
+import pytest
+import scenes
+
 # slowest first (seconds on two cores, alone): the tiny pipeline ~700, the interruption chain ~60
 FIRST = ("test_pipeline_tiny.py", "test_interruption.py")
 
@@ -20,3 +23,17 @@ def pytest_collection_modifyitems(session, config, items):
         return FIRST.index(name) if name in FIRST else len(FIRST)
 
     items.sort(key=rank)           # stable: the order within and among the others is kept
+
+
+# ----------------------------------------------------------------------------- shared fixtures
+# A module that defines a fixture of the same name (test_localization's own `world`) uses its own.
+@pytest.fixture(scope="module")
+def world():
+    """(phantom, scene, reference trajectory) of one rendered synthetic phantom (tests/scenes.py)."""
+    return scenes.build_world()
+
+
+@pytest.fixture(scope="module")
+def mask():
+    """The 256 px test camera's field-stop mask, eroded as the features stage does (uint8)."""
+    return scenes.eroded_field_mask()

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from test_reconstruction import CAM, _write_video_frames, world  # noqa: F401 -- fixture
+from scenes import CAM, eroded_field_mask, render, write_video_frames
 
 from calyxcheck import learned
 from calyxcheck.camera import camera_center
@@ -76,10 +76,9 @@ def test_auto_is_learned_with_cuda_and_sift_without():
 
 def test_the_switch_changes_the_backend_that_runs(world):  # noqa: F811
     _, scene, tr = world
-    from test_reconstruction import _render
 
-    grey = cv2.cvtColor(_render(scene, tr, 300), cv2.COLOR_BGR2GRAY)
-    mask = cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
+    grey = cv2.cvtColor(render(scene, tr, 300), cv2.COLOR_BGR2GRAY)
+    mask = eroded_field_mask()
     sift = make_extractor(make_conf({"type": "sift"}))
     aliked = make_extractor(make_conf({"type": "aliked"}))
     assert type(make_matcher(aliked.conf)).__name__ == "NNRatioMatcher"
@@ -108,13 +107,12 @@ def test_lightglue_in_the_jobs_threads_matches_as_in_one(world):  # noqa: F811
     import threading
 
     import torch
-    from test_reconstruction import _render
 
     _, scene, tr = world
     conf = make_conf({"type": "aliked", "matcher": "lightglue", "device": "cpu"})
     extract, matcher = make_extractor(conf), make_matcher(conf)
-    mask = cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
-    feats = [extract(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask)
+    mask = eroded_field_mask()
+    feats = [extract(cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask)
              for i in range(300, 316, 2)]
     pairs = [(i, j) for i in range(len(feats)) for j in range(i + 1, min(i + 3, len(feats)))]
     verify = {"min_matches": 15, "ransac_px": 2.0}
@@ -147,7 +145,7 @@ def test_aliked_lightglue_reference_localizes_held_out_frames(world, tmp_path): 
     reference implementation give the same counts, so it is the model, not the port."""
     _, scene, tr = world
     frames = list(range(300, 324, 2))
-    fs = _write_video_frames(tmp_path, scene, tr, frames)
+    fs = write_video_frames(tmp_path, scene, tr, frames)
     conf = {"features": {"type": "aliked", "matcher": "lightglue"}, "retrieval_k": 2,
             "sequential_overlap": 3, "min_flow_px": 0.0, "num_threads": 2}
     summary = reconstruct([fs], CAM, tmp_path / "frames", tmp_path / "ref", conf)
@@ -172,11 +170,10 @@ def test_aliked_lightglue_reference_localizes_held_out_frames(world, tmp_path): 
     index = ReferenceIndex.from_files(ref / "sfm", ref / "database.db", ref / "keyframes.parquet",
                                       {"retrieval_k": 3, "vocabulary_size": 8},
                                       reference_features=summary["conf"]["features"])
-    from test_reconstruction import _render
 
-    mask = cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
+    mask = eroded_field_mask()
     query = [303, 311, 319]
-    table = localize_video(index, [(i, i / 30.0, cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY))
+    table = localize_video(index, [(i, i / 30.0, cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY))
                                    for i in query], CAM, mask, {"floor_mm": 1e6})
     assert table["localized"].to_pylist() == [True] * 3, table.to_pylist()
     from calyxcheck.camera import qt_to_pose

@@ -8,14 +8,11 @@ import hashlib
 import cv2
 import numpy as np
 import pytest
-from test_reconstruction import _angle_deg, _transit_pairs, world  # noqa: F401 -- fixture
+from scenes import CAM, angle_deg, render, transit_pairs
 
 from calyxcheck import learned
-from calyxcheck.camera import Camera
 from calyxcheck.features import Features, verify_pair
-from calyxcheck.synth.render import render_frame
 
-CAM = Camera.endoscope(256)
 SIZE = (CAM.width, CAM.height)
 
 
@@ -25,11 +22,6 @@ def _weights_or_skip() -> None:
             learned.weights_path(name)
     except learned.LearnedFeaturesUnavailable as exc:
         pytest.skip(str(exc))
-
-
-@pytest.fixture(scope="module")
-def mask():
-    return cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
 
 
 @pytest.fixture(scope="module")
@@ -45,12 +37,10 @@ def matcher():
 
 
 def _grey(scene, tr, i) -> np.ndarray:
-    fr = render_frame(scene, CAM, tr.R[i], tr.t[i], np.random.default_rng(i),
-                      prev_pose=(tr.R[i - 1], tr.t[i - 1]))
-    return cv2.cvtColor(fr.image, cv2.COLOR_BGR2GRAY)
+    return cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY)
 
 
-def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):  # noqa: F811 -- the imported fixture
+def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):
     """Four transit pairs 6 frames apart (~1.8 mm baseline), the pairs the SIFT test uses.
 
     Measured (kornia 0.9.2, torch 2.13 CPU): rotation error 0.28-0.98°, translation direction
@@ -60,7 +50,7 @@ def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):  #
     """
     _, scene, tr = world
     errors = []
-    for i in _transit_pairs(tr, 6, 4):
+    for i in transit_pairs(tr, 6, 4):
         j = i + 6
         f1, f2 = extractor.extract_batch([_grey(scene, tr, i), _grey(scene, tr, j)], mask)
         m = matcher(f1, f2, SIZE, SIZE)
@@ -70,14 +60,14 @@ def test_relative_pose_matches_ground_truth(world, mask, extractor, matcher):  #
         assert inl.sum() >= 100, f"pair {i}-{j}: only {inl.sum()} inliers of {len(m)} matches"
         R_gt = tr.R[j] @ tr.R[i].T
         t_gt = tr.t[j] - R_gt @ tr.t[i]
-        rot_err = _angle_deg(R @ R_gt.T)
+        rot_err = angle_deg(R @ R_gt.T)
         dir_err = float(np.degrees(np.arccos(np.clip(t @ t_gt / np.linalg.norm(t_gt), -1, 1))))
         errors.append((i, round(rot_err, 2), round(dir_err, 2), int(inl.sum())))
     assert max(e[1] for e in errors) < 2.0, errors
     assert max(e[2] for e in errors) < 8.0, errors
 
 
-def test_features_follow_the_interface_and_the_mask(world, mask, extractor):  # noqa: F811 -- the imported fixture
+def test_features_follow_the_interface_and_the_mask(world, mask, extractor):
     _, scene, tr = world
     grey = _grey(scene, tr, 300)
     full = extractor(grey)
@@ -103,7 +93,7 @@ def test_features_follow_the_interface_and_the_mask(world, mask, extractor):  # 
     np.testing.assert_array_equal(few.keypoints, f.keypoints[:100])
 
 
-def test_batch_equals_single_images(world, mask, extractor):  # noqa: F811 -- the imported fixture
+def test_batch_equals_single_images(world, mask, extractor):
     _, scene, tr = world
     greys = [_grey(scene, tr, i) for i in (400, 404, 408)]
     batched = learned.AlikedExtractor({"device": "cpu", "batch_size": 2}).extract_batch(greys, mask)

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from test_reconstruction import CAM, _render, _write_video_frames, world  # noqa: F401 -- fixture
+from scenes import CAM, eroded_field_mask, render, write_video_frames
 
 from calyxcheck.camera import camera_center, qt_to_pose
 from calyxcheck.localization import LocalizationError, ReferenceIndex, localize_video
@@ -49,7 +49,7 @@ def refs(world, ckpt, tmp_path_factory):  # noqa: F811
     summary)}, and the frames root."""
     _, scene, tr = world
     root = tmp_path_factory.mktemp("netvlad_refs")
-    fs = _write_video_frames(root, scene, tr, REF_FRAMES)
+    fs = write_video_frames(root, scene, tr, REF_FRAMES)
     out = {}
     for kind, c in (("netvlad", ckpt), ("vlad", None)):
         out[kind] = (root / kind, reconstruct([fs], CAM, root / "frames", root / kind, _conf(c)))
@@ -111,8 +111,8 @@ def test_netvlad_index_localizes_held_out_frames(refs, ckpt, world):  # noqa: F8
     stored = dict(zip(kf["name"].to_pylist(), kf["global_descriptor"].to_pylist()))
     np.testing.assert_array_equal(index.vlad, np.array([stored[n] for n in index.names], np.float32))
 
-    mask = cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
-    frames = [(i, i / 30.0, cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY)) for i in QUERY]
+    mask = eroded_field_mask()
+    frames = [(i, i / 30.0, cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY)) for i in QUERY]
     table = localize_video(index, frames, CAM, mask, conf, workers=2)   # NetVLAD in the workers
     assert table["localized"].to_pylist() == [True] * 3, table.to_pylist()
     meta = json.loads(table.schema.metadata[b"localization"])

@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from scenes import CAM, angle_deg, render, transit_pairs, write_video_frames
 
 from calyxcheck.camera import Camera, camera_center
 from calyxcheck.features import make_extractor, make_matcher, match, verify_pair
@@ -27,50 +28,6 @@ from calyxcheck.reconstruction import (
 )
 from calyxcheck.registration import apply_similarity, umeyama
 from calyxcheck.retrieval import Vocabulary, top_k
-from calyxcheck.synth.anatomy import AnatomyParams
-from calyxcheck.synth.phantom import build_phantom
-from calyxcheck.synth.render import Scene, render_frame
-from calyxcheck.synth.texture import WallTexture
-from calyxcheck.synth.trajectory import generate_trajectory
-
-CAM = Camera.endoscope(256)
-
-
-@pytest.fixture(scope="module")
-def world():
-    ph = build_phantom(11, AnatomyParams(n_minor=(4, 4), n_major=(2, 2)))
-    lo, hi = ph.anatomy.bbox()
-    scene = Scene(ph.wall, ph.stones, WallTexture.bake(11, lo, hi))
-    tr = generate_trajectory(ph, "reference", np.random.default_rng(11), speed_scale=1.0)
-    return ph, scene, tr
-
-
-def _render(scene, tr, i):
-    fr = render_frame(scene, CAM, tr.R[i], tr.t[i], np.random.default_rng(i),
-                      prev_pose=(tr.R[i - 1], tr.t[i - 1]))
-    return fr.image
-
-
-@pytest.fixture(scope="module")
-def mask():
-    return cv2.erode(CAM.field_mask().astype(np.uint8) * 255, np.ones((9, 9), np.uint8))
-
-
-def _angle_deg(R):
-    return np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-
-
-def _transit_pairs(tr, gap: int, n: int) -> list[int]:
-    """Frames i where the camera translates >= 1.5 mm and turns < 10° by frame i + gap (the
-    sweeps inside cups are rotation-dominated and leave the essential matrix ill-posed)."""
-    c = tr.position_mm
-    ok = []
-    for i in range(50, tr.n_frames - gap - 1, 7):
-        turn = np.degrees(np.arccos(np.clip(tr.R[i, 2] @ tr.R[i + gap, 2], -1, 1)))
-        if np.linalg.norm(c[i + gap] - c[i]) >= 1.5 and turn < 10:
-            ok.append(i)
-    return [ok[k] for k in np.linspace(0, len(ok) - 1, n).astype(int)]
-
 
 def test_verified_relative_pose_matches_ground_truth(world, mask):
     _, scene, tr = world
@@ -78,16 +35,16 @@ def test_verified_relative_pose_matches_ground_truth(world, mask):
     errors = []
     # 8 transits: a single pair's error depends on its view (0.2-5 degrees in both the old,
     # periodic, and the present wall texture); the median does not
-    for i in _transit_pairs(tr, 6, 8):
+    for i in transit_pairs(tr, 6, 8):
         j = i + 6
-        f1 = ex(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask)
-        f2 = ex(cv2.cvtColor(_render(scene, tr, j), cv2.COLOR_BGR2GRAY), mask)
+        f1 = ex(cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask)
+        f2 = ex(cv2.cvtColor(render(scene, tr, j), cv2.COLOR_BGR2GRAY), mask)
         m = match(f1.descriptors, f2.descriptors)
         inl, E, R, t = verify_pair(f1.keypoints, f2.keypoints, m, CAM)
         assert inl.sum() >= 40, f"only {inl.sum()} inliers of {len(m)} matches"
         R_gt = tr.R[j] @ tr.R[i].T
         t_gt = tr.t[j] - R_gt @ tr.t[i]
-        rot_err = _angle_deg(R @ R_gt.T)
+        rot_err = angle_deg(R @ R_gt.T)
         dir_err = np.degrees(np.arccos(np.clip(t @ t_gt / np.linalg.norm(t_gt), -1, 1)))
         errors.append((rot_err, dir_err))
     print(errors)
@@ -116,7 +73,7 @@ def test_sift_extractor_is_safe_in_threads(world, mask):
     frames came out of it differently."""
     _, scene, tr = world
     ex = make_extractor({})
-    greys = [cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY) for i in range(400, 480, 10)]
+    greys = [cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY) for i in range(400, 480, 10)]
     one = [ex(g, mask) for g in greys]
     with ThreadPoolExecutor(2) as pool:
         two = list(pool.map(lambda k: ex(greys[k % len(greys)], mask), range(20 * len(greys))))
@@ -131,7 +88,7 @@ def test_threaded_pair_matching_gives_what_one_thread_gives(world, mask):
     order, as one thread."""
     _, scene, tr = world
     ex = make_extractor({})
-    feats = [ex(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask) for i in range(300, 336, 3)]
+    feats = [ex(cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask) for i in range(300, 336, 3)]
     pairs = [(i, j) for i in range(len(feats)) for j in range(i + 1, min(len(feats), i + 4))]
     conf = {"min_matches": 15, "ransac_px": 1.0}
     one = list(match_pairs(feats, pairs, make_matcher({}), CAM, conf, workers=1))
@@ -149,8 +106,8 @@ def test_vlad_retrieves_temporal_neighbours(world, mask):
     _, scene, tr = world
     ex = make_extractor({})
     idx = list(range(150, 1200, 60))
-    feats = [ex(cv2.cvtColor(_render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask) for i in idx]
-    feats_near = [ex(cv2.cvtColor(_render(scene, tr, i + 4), cv2.COLOR_BGR2GRAY), mask) for i in idx]
+    feats = [ex(cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY), mask) for i in idx]
+    feats_near = [ex(cv2.cvtColor(render(scene, tr, i + 4), cv2.COLOR_BGR2GRAY), mask) for i in idx]
     vocab = Vocabulary.train([f.descriptors for f in feats + feats_near], k=32)
     db = np.stack([vocab.vlad(f.descriptors) for f in feats])
     q = np.stack([vocab.vlad(f.descriptors) for f in feats_near])
@@ -213,22 +170,6 @@ def test_a_lone_loop_pair_is_left_out_and_a_band_of_them_kept():
     assert supported_loops([lone], videos, ranks, window=3, min_support=0) == {lone}
 
 
-def _write_video_frames(tmp_path, scene, tr, frames, name="ref"):
-    img_dir = tmp_path / "frames" / name / "images"
-    img_dir.mkdir(parents=True)
-    files = []
-    for i in frames:
-        f = f"{i:06d}.jpg"
-        cv2.imwrite(str(img_dir / f), _render(scene, tr, i), [cv2.IMWRITE_JPEG_QUALITY, 95])
-        files.append(f)
-    tab = pa.table({"frame": np.array(frames, np.int64), "t_s": np.array(frames) / 30.0, "file": files,
-                    "sharpness": np.full(len(frames), 100.0), "brightness": np.full(len(frames), 100.0)})
-    pq.write_table(tab, tmp_path / "frames" / name / "frames.parquet")
-    cv2.imwrite(str(tmp_path / "frames" / name / "mask.png"), CAM.field_mask().astype(np.uint8) * 255)
-    return FrameSet(name, img_dir, tmp_path / "frames" / name / "frames.parquet",
-                    tmp_path / "frames" / name / "mask.png")
-
-
 # every keyframe mapped (the strided default is tested against this model)
 TINY_REF_CONF = {"retrieval_k": 5, "min_flow_px": 0.0, "mapping_stride": 1, "num_threads": 2}
 # a strided mapping by the stride alone: no motion or overlap bound is reached
@@ -240,7 +181,7 @@ def tiny_ref(world, tmp_path_factory):
     """A stretch of a slow reference video, reconstructed: (root folder, summary)."""
     _, scene, tr = world
     root = tmp_path_factory.mktemp("tiny_ref")
-    fs = _write_video_frames(root, scene, tr, list(range(300, 420, 2)))
+    fs = write_video_frames(root, scene, tr, list(range(300, 420, 2)))
     return root, reconstruct([fs], CAM, root / "frames", root / "ref", TINY_REF_CONF)
 
 
@@ -335,7 +276,7 @@ def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
     reconstruction.json says so, and the job fails naming what registered."""
     _, scene, tr = world
     frames = list(range(300, 340, 2)) + list(range(1000, 1040, 2))
-    fs = _write_video_frames(tmp_path, scene, tr, frames)
+    fs = write_video_frames(tmp_path, scene, tr, frames)
     with pytest.raises(ReconstructionError, match="registered"):
         reconstruct([fs], CAM, tmp_path / "frames", tmp_path / "ref",
                     {"retrieval_k": 0, "min_flow_px": 0.0, "min_registered_fraction": 0.8,
