@@ -91,7 +91,7 @@ test-all: $(STAMP) system-deps browser
 # the benchmark (not CI): the demo seed's cohort in $(BENCH_DIR)/, the whole workflow, per-step
 # seconds, frames/s and peak RSS, stage 2 again in process (median of 3), accuracy -> bench.json
 bench: $(STAMP) system-deps
-	$(BIN)/python scripts/bench.py --out $(BENCH_DIR) --seed $(SEED) --cores $(CORES) --json bench.json
+	$(BIN)/python tools/bench.py --out $(BENCH_DIR) --seed $(SEED) --cores $(CORES) --json bench.json
 
 lint: $(STAMP)
 	$(BIN)/snakemake --lint --configfile $(DEMO_DIR)/config.yaml

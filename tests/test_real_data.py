@@ -3,7 +3,7 @@ have; every test here skips with the reason when it is absent).
 
 The 35 sinus-endoscopy frames (1920x1080, undistorted, with published pinhole intrinsics and
 that project's own SfM poses) go through the frames stage and ``reconstruct`` at a 400 px
-working size; ``scripts/bench_real_frames.py`` gives the full figures at several sizes.
+working size; ``tools/bench_real_frames.py`` gives the full figures at several sizes.
 """
 
 from __future__ import annotations

@@ -17,11 +17,11 @@ own size, re-encoded the same way), against the run's reference model. Figures p
   share of its vertices seen over the video; the largest difference from the full-size run
   over the calyces, in percentage points.
 
-    .venv/bin/python scripts/bench_working_size.py /tmp/seeds/seed-31 --video phantom-A_expert \\
+    .venv/bin/python tools/bench_working_size.py /tmp/seeds/seed-31 --video phantom-A_expert \\
         [--frames 150] [--sizes 0,640,400] [--json rows.json]
 
 ``COHORT`` is a folder with ``data/`` (a generated cohort) and ``results/`` (its stage 1 done,
-e.g. by ``scripts/bench_reference_seeds.py``).
+e.g. by ``tools/bench_reference_seeds.py``).
 """
 
 from __future__ import annotations

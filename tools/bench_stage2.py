@@ -9,7 +9,7 @@ anything runs, to time the issue's 320 px case against a 256 px demo reference; 
 an upscaled run is not that of native 320 px frames. Not for CI: machines here are shared, so
 quote medians of repeats and compare ratios on the same machine.
 
-    .venv/bin/python scripts/bench_stage2.py results/demo --ground-truth data/demo/ground_truth \\
+    .venv/bin/python tools/bench_stage2.py results/demo --ground-truth data/demo/ground_truth \\
         --videos phantom-B_expert,phantom-A_trainee-2 --threads 2 --width 320 --repeat 3
 
 ``--processes 2 --threads 1`` runs the videos as the workflow does on two cores: one core a

@@ -10,7 +10,7 @@ ones), the time and the peak memory. With ``--real PATH`` a real segmentation (o
 labelled too and its QA picture written. Prints one line per anatomy and the counts the issue
 asks for (count exactly right on >= 9 of 10 anatomies, Dice >= 0.85 for >= 90 % of calyces).
 
-    .venv/bin/python scripts/bench_calyx_labels.py --seeds 0-9 [--presets tiny,demo,paper]
+    .venv/bin/python tools/bench_calyx_labels.py --seeds 0-9 [--presets tiny,demo,paper]
         [--conf '{"min_branch_mm": 5}'] [--real ../shared/data/pcnl/Calyx_Segmentation.seg.nrrd
         --qa /tmp/real_qa.png] [--json rows.json]
 """

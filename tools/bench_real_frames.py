@@ -26,7 +26,7 @@ and ``reconstruct`` with the project's defaults, for each ``--sizes`` value of
 The published poses are another SfM's estimates, not ground truth. Exits 2 with a message
 when the folder is absent (a clone does not have it).
 
-    .venv/bin/python scripts/bench_real_frames.py --out /tmp/sinus [--sizes 640,0] [--json rows.json]
+    .venv/bin/python tools/bench_real_frames.py --out /tmp/sinus [--sizes 640,0] [--json rows.json]
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ truth, the error of the verified relative poses: rotation (median, fraction over
 translation direction (median, on the pairs at least 1 mm apart). So the matchers can be compared on the reference's
 own pairs at a fraction of the cost of mapping with LightGlue on the CPU.
 
-    .venv/bin/python scripts/bench_matchers.py /tmp/cmp/aliked-nn/results/reference/phantom-A \\
+    .venv/bin/python tools/bench_matchers.py /tmp/cmp/aliked-nn/results/reference/phantom-A \\
         --ground-truth data/demo/ground_truth --pairs 400 --threads 2
 """
 

@@ -5,7 +5,7 @@ Stage 1 per phantom, split by step (features, retrieval, matching + verification
 frames; stage 2 per query video (localize, visibility: wall seconds, ms per frame, peak RSS).
 Machines here are shared: quote medians and compare ratios on the same machine.
 
-    .venv/bin/python scripts/bench_pipeline.py results/demo
+    .venv/bin/python tools/bench_pipeline.py results/demo
 """
 
 from __future__ import annotations

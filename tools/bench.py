@@ -5,7 +5,7 @@
 2. the whole workflow on it (``snakemake --cores CORES``), timed;
 3. per step, from the jobs' Snakemake benchmarks: seconds, frames per second and peak RSS;
    stage 1 seconds per 2000 reference frames, stage 2 seconds per 1000 query frames;
-4. stage 2 again in this process (``scripts/bench_stage2.py``'s ``run_video``), ``--repeat``
+4. stage 2 again in this process (``tools/bench_stage2.py``'s ``run_video``), ``--repeat``
    times, medians: localize / visibility / visitation ms per frame, visibility Mrays/s, and the
    scaling at 250 / 500 / 1000 query frames (the first N frames of the query videos in turn);
 5. the accuracy figures of the same run (each reference's ``accuracy.json``, the
@@ -14,7 +14,7 @@
 Prints one table and writes everything to ``--json`` (default ``bench.json``). Machines here
 are shared: run it alone, quote medians and compare ratios on the same machine.
 
-    .venv/bin/python scripts/bench.py --out bench --seed 7 --cores 2 --json bench.json
+    .venv/bin/python tools/bench.py --out bench --seed 7 --cores 2 --json bench.json
 """
 
 from __future__ import annotations
@@ -100,7 +100,7 @@ def workflow_figures(data: Path, results: Path) -> dict:
 def stage2_figures(data: Path, results: Path, repeat: int, threads: int) -> dict:
     """Stage 2 in this process, medians of ``repeat`` runs: per video and pooled, the scaling at
     250 / 500 / 1000 frames, and the visibility ray rate."""
-    sys.path.insert(0, str(REPO / "scripts"))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))   # its sibling bench_stage2.py
     import cv2  # before pycolmap (see environment-notes.md)
     from bench_stage2 import run_video
 

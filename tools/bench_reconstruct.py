@@ -5,11 +5,11 @@ Reads the frames, masks and intrinsics of a finished run (``RESULTS/frames``,
 :func:`calyxcheck.reconstruction.main` with the defaults (or ``--conf``) on ``--threads``
 cores, writes the model under ``OUT`` (nothing under ``RESULTS`` is touched) and prints the
 time of each step, the total per 2000 reference frames (linear scaling, as
-``scripts/bench_pipeline.py``) and the model's size. ``register`` is not timed here: its
+``tools/bench_pipeline.py``) and the model's size. ``register`` is not timed here: its
 Snakemake benchmark is in ``RESULTS/benchmarks/register/``. Machines here are shared: run it
 alone and compare ratios on the same machine.
 
-    .venv/bin/python scripts/bench_reconstruct.py data/demo/videos.tsv results/demo phantom-A /tmp/rec
+    .venv/bin/python tools/bench_reconstruct.py data/demo/videos.tsv results/demo phantom-A /tmp/rec
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ one video hides in a small mean). Prints one line per phantom and the counts (ri
 which a lab sees; accepted although wrong, which it does not; seeds with every phantom right,
 the issue's measure); with ``--json`` also writes the rows.
 
-    .venv/bin/python scripts/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo] [--trainees 0]
+    .venv/bin/python tools/bench_reference_seeds.py --out /tmp/seeds --seeds 0-9 [--preset demo] [--trainees 0]
 
 A seed's folders are kept (``OUT/seed-N/data``, ``OUT/seed-N/results``) and a finished seed is
 not recomputed, so the script can be stopped and restarted. With ``--trainees 0`` a demo seed

@@ -1,10 +1,10 @@
 """Success rate and accuracy of automatic registration over many synthetic phantoms (not CI).
 
-For each seed: a phantom, an honestly simulated SfM cloud (the test suite's simulator), a random
+For each seed: a phantom, an honestly simulated SfM cloud (calyxcheck.synth.sfm_cloud), a random
 similarity; automatic registration must bring the clean points back within ``--max-error-mm``
 (mean) and the scale within 1 %. Prints one line per seed and the success count.
 
-    .venv/bin/python scripts/bench_registration.py --seeds 0-9 [--set use_fpfh=false ...]
+    .venv/bin/python tools/bench_registration.py --seeds 0-9 [--set use_fpfh=false ...]
 """
 
 from __future__ import annotations
@@ -14,17 +14,10 @@ import json
 import logging
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_registration import TINY, make_case, point_error_mm  # noqa: E402
-
-from calyxcheck.registration import (  # noqa: E402
-    RegistrationError,
-    register_to_mesh,
-    similarity_parts,
-)
-from calyxcheck.synth.anatomy import AnatomyParams  # noqa: E402
+from calyxcheck.registration import RegistrationError, register_to_mesh, similarity_parts
+from calyxcheck.synth.anatomy import AnatomyParams
+from calyxcheck.synth.sfm_cloud import TINY, make_case, point_error_mm
 
 logger = logging.getLogger("bench_registration")
 

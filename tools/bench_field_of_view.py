@@ -11,7 +11,7 @@ are written as a 10 fps video and the detected mask compared with the published
 ``undistorted_mask.jpg``, as given and at its best translation (the published mask need not be
 of these frames' geometry). Skipped with a message when the folder is absent.
 
-    .venv/bin/python scripts/bench_field_of_view.py data/demo/videos/phantom-A_trainee-1.mp4 \\
+    .venv/bin/python tools/bench_field_of_view.py data/demo/videos/phantom-A_trainee-1.mp4 \\
         --out /tmp/fov [--frames 300] [--sinus ../shared/data/sinus]
 """
 

@@ -6,7 +6,7 @@ default), and each with and without the gap-bridged (interpolated) frames, all a
 expert annotations. Prints one line per mode with the
 errors split into missed visits and glances or skips counted as visits.
 
-    .venv/bin/python scripts/eval_modes.py results/demo data/demo/annotations.tsv
+    .venv/bin/python tools/eval_modes.py results/demo data/demo/annotations.tsv
 """
 
 from __future__ import annotations

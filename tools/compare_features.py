@@ -21,7 +21,7 @@ With ``--try-blurred`` the query frames below the sharpness cut are localized to
 (``localize.min_sharpness_rel: 0``) in every configuration; by default they are skipped, as
 in the workflow, and only interpolated.
 
-    .venv/bin/python scripts/compare_features.py --data data/demo --out /tmp/cmp \\
+    .venv/bin/python tools/compare_features.py --data data/demo --out /tmp/cmp \\
         --phantoms phantom-A --cores 2 --try-blurred [--json /tmp/cmp/compare.json]
 
 A finished configuration is not run again (Snakemake finds its outputs), so the script can be
