@@ -1,7 +1,7 @@
 # Stage 2 (paper's stage 2a/2b): each query video is localized frame by frame against its
 # phantom's registered reference (localize), ray cast into the CT mesh (visibility), scored per
 # calyx (visitation), pictured for a visual check (qa) and, where truth exists, evaluated
-# (evaluate). See calyxcheck/localization.py, visibility.py, visitation.py, meshrender.py and
+# (evaluate). See calyxcheck/localization/, visibility.py, visitation.py, meshrender.py and
 # evaluation.py.
 
 
