@@ -253,7 +253,7 @@ def test_timeline_underlines_the_frames_with_the_scope_inside(world):
     """camera_inside in frames 5 and 6 of the visited calyx (in view) and 9 (a row with nothing
     of it seen, as the visibility stage writes for the enclosing calyx): exactly those cells
     get the dark underline, and frame 9's cell is not tinted as if part of it were seen."""
-    from calyxcheck.report import INK_RGB, _mix
+    from calyxcheck.report.video import INK_RGB, _mix
 
     vis = world["visibility"]
     cols = {n: vis[n].to_pylist() for n in vis.column_names}

@@ -2,7 +2,7 @@
 # query video become one DuckDB database (cohort), a picture per video and an HTML page
 # (video_report, cohort_report) and, where truth exists, the evaluation summary (summary).
 # With visitation.vs_thd auto the threshold is learned from the annotations first (thresholds).
-# See calyxcheck/cohort.py, thresholds.py, summary.py and report.py.
+# See calyxcheck/cohort.py, thresholds.py, summary.py and report/.
 
 
 rule thresholds:
