@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .segmentation import LabelVolume, SegmentationError
+from .ctio import LabelVolume, SegmentationError
 
 __all__ = ["default_conf", "CenterlineTree", "CalyxLabelling", "label_calyces", "from_labels",
            "compare_labels",
