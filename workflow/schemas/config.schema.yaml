@@ -290,10 +290,8 @@ properties:
         properties:
           skeleton:
             description: >-
-              How the lumen's centreline is traced: teasar (kimimaro's TEASAR, GPL-3.0) or
-              thinning (scikit-image's 3-D thinning, BSD). On the real dilated phantom
-              segmentation tried, thinning found 5 calyces and TEASAR 10; on generated
-              anatomies both were right (environment-notes.md).
+              How the lumen's centreline is traced: teasar (kimimaro's TEASAR, GPL-3.0) or thinning
+              (scikit-image's 3-D thinning, BSD). docs/tuning.md compares them.
             type: string
             enum: [teasar, thinning]
             default: teasar
@@ -314,11 +312,11 @@ properties:
             default: 1.5
           teasar_const_mm:
             description: >-
-              The constant part of TEASAR's invalidation radius, mm. The radius is the
-              distance to the nearest wall, which in a flat, dilated lumen is half its
-              thickness; this keeps such a lumen from growing parallel branches (the real
-              dilated phantom segmentation tried: 77 terminal branches at 2 mm, 17 at 6 mm, 10
-              to 12 calyces for 5-8 mm; generated anatomies were the same for 2-6 mm).
+              The constant part of TEASAR's invalidation radius (mm): after each path to a new
+              terminal, lumen voxels within teasar_scale x the local radius + this of the path are
+              no targets any more. The radius is the distance to the nearest wall, half the
+              thickness of a flat lumen; this constant keeps a flat, dilated lumen from growing
+              parallel branches (docs/tuning.md).
             type: number
             minimum: 0
             default: 6.0
@@ -548,9 +546,8 @@ properties:
         default: 1.0e-5
       ba_local_function_tolerance:
         description: >-
-          Incremental mapper -- the same for the local bundle adjustments. Keep COLMAP's 0: at
-          1e-5 the mapper collapsed part of a demo model to a point (2 of 2 mappings of demo
-          seed 1, phantom A; none at 0).
+          Incremental mapper: the function tolerance of the local bundle adjustments (COLMAP's).
+          Keep 0: a looser one collapsed part of a model to a point (docs/tuning.md).
         type: number
         minimum: 0
         default: 0.0
@@ -569,14 +566,11 @@ properties:
         default: 0.5
       incomplete_below_fraction:
         description: >-
-          When the largest model holds fewer keyframes than this share, the database is
-          mapped again with the next mapper seeds (incomplete_remap_attempts) and the model
-          holding the most keyframes is kept (reconstruction.json "mapping"). The 2-thread
-          mapper does not repeat exactly: one mapping of the tiny cohort in CI left 120 of
-          958 keyframes out, where 4 mappings here (seeds 0-2, one on a loaded machine) held
-          956. Demo models hold 0.99-1.0. A strided mapping (mapping_stride > 1) below this
-          share is not mapped again with the next seed: the pairs are matched and mapped
-          again with every keyframe mapped (reconstruction.json "strided_first").
+          When the largest model holds fewer keyframes than this share, the database is mapped
+          again with the next mapper seeds (incomplete_remap_attempts) and the model holding the
+          most keyframes is kept (reconstruction.json "mapping"). A strided mapping (mapping_stride
+          > 1) below this share is matched and mapped again with every keyframe mapped instead
+          (reconstruction.json "strided_first").
         type: number
         minimum: 0
         maximum: 1
@@ -590,21 +584,18 @@ properties:
         default: 1
       collapse_depth_ratio:
         description: >-
-          Scale collapse check after mapping -- a registered keyframe whose median point depth
-          is below this share of the model's median is collapsed (the mapper shrank part of
-          the model towards a point; healthy demo models have every keyframe at >= 0.5). Such
-          keyframes are deregistered and the mapper continues from the rest. 0 turns the check
-          off.
+          Scale collapse check after mapping: a registered keyframe whose median point depth is
+          below this share of the model's median is collapsed (the mapper shrank part of the model
+          towards a point). Such keyframes are deregistered and the mapper continues from the rest.
+          0 turns the check off.
         type: number
         minimum: 0
         exclusiveMaximum: 1
         default: 0.2
       collapse_retries:
         description: >-
-          Continuations of the mapping after a scale collapse; keyframes still collapsed after
-          the last one stay unregistered (reconstruction.json, "collapse"). On demo seed 1
-          phantom A one continuation put 559 of 643 collapsed keyframes back; a second one
-          registered the other 84 collapsed again.
+          Continuations of the mapping after a scale collapse; keyframes still collapsed after the
+          last one stay unregistered (reconstruction.json, "collapse").
         type: integer
         minimum: 0
         default: 1
@@ -624,11 +615,9 @@ properties:
         default: 1.0
       em_prior_robust_loss:
         description: >-
-          A Cauchy loss on the position priors (COLMAP's use_robust_loss_on_prior_position).
-          Off by default: with it, a stretch of the model that drifted far from its priors
-          costs almost nothing, and on demo seed 7 five of nine mappings kept such a stretch
-          4-28 mm off (none of nine quiet mappings without it). On for EM tracks with gross
-          outliers.
+          A Cauchy loss on the position priors (COLMAP's use_robust_loss_on_prior_position). Off by
+          default: with it, a stretch of the model that drifted far from its priors costs almost
+          nothing and can stay there (docs/tuning.md). On for EM tracks with gross outliers.
         type: boolean
         default: false
       seed:
@@ -669,31 +658,27 @@ properties:
         default: 0.15
       max_inconsistent_fraction:
         description: >-
-          The job fails when the piecewise correction leaves more than this share of the SfM
-          points reprojecting off their observations (piecewise_options.max_error_after_px):
-          the model drifted or broke more than the CT wall can correct. Healthy demo models
-          (seeds 1-4): <= 0.10; the misregistered seed-4 phantom-B model: 0.68. With
-          piecewise: false there is no correction and no such check.
+          The job refuses the model when the piecewise correction leaves more than this share of
+          the SfM points reprojecting off their observations
+          (piecewise_options.max_error_after_px): the model drifted or broke more than the CT wall
+          can correct. With piecewise: false there is no correction and no such check.
         type: number
         minimum: 0
         maximum: 1
         default: 0.3
       max_em_error_mm:
         description: >-
-          Where the phantom has an EM-tracked reference video, the job fails when its
-          registered keyframes are farther than this (mean, mm) from the tracked positions
-          after a rigid fit on 10 % of them (as accuracy.json's em_pose_error): a piece of the
-          model is misplaced although it fits the CT wall. Healthy demo models: <= 0.56 mm;
-          the misregistered seed-4 phantom-B model: 11.7 mm.
+          Where the phantom has an EM-tracked reference video, the job refuses the model when its
+          registered keyframes are farther than this (mean, mm) from the tracked positions after a
+          rigid fit on 10 % of them (as accuracy.json's em_pose_error): a piece of the model is
+          misplaced although it fits the CT wall.
         type: number
         exclusiveMinimum: 0
         default: 3.0
       max_em_outlier_fraction:
         description: >-
-          ... and when more than this share of them are more than 3 mm off (a misplaced piece
-          shows there even when the mean stays small). Healthy demo models: <= 0.003; demo
-          seed 4 phantom B mapped again with seed 1 (1.0 mm mean, registered automatically,
-          but 12 query poses 33 mm off in stage 2 where it was wrong): 0.065.
+          ... and when more than this share of them are more than 3 mm off (a misplaced piece shows
+          there even when the mean stays small).
         type: number
         minimum: 0
         maximum: 1
@@ -946,20 +931,15 @@ properties:
         default: null
       max_survivors:
         description: >-
-          Stop matching a query frame once this many reference frames passed the
-          essential-matrix filter (the temporal-prior frames are tried first); 0 tries all.
-          3 rather than 4 saved ~8 ms per frame at the same pose error on the demo; 2 rather
-          than 3, with the tracking of track_frames, another ~4 ms per 320 px frame, with the
-          same frames localized and the same calyx classification on the demo's 8 queries.
+          Stop matching a query frame once this many reference frames passed the essential-matrix
+          filter (the temporal-prior frames are tried first); 0 tries all.
         type: integer
         minimum: 0
         default: 2
       triangulated_only:
         description: >-
-          Match a query frame only to the reference keypoints that observe a 3D point (about
-          half of them; the others cannot enter PnP). On the demo (8 videos, 2658 frames) it
-          cut the matching time by about a quarter at the same pose error, and localized 7 more
-          frames of one trainee video.
+          Match a query frame only to the reference keypoints that observe a 3D point (about half
+          of them; the others cannot enter PnP).
         type: boolean
         default: true
       min_inliers:
@@ -1006,10 +986,7 @@ properties:
         default: 20
       min_pnp_inlier_ratio:
         description: >-
-          And the share of the 2D-3D correspondences those inliers must be (0 = off). The
-          gross poses seen so far (tiny seed 0, whose reference misses half the phantom) had
-          0.65-0.69; correct poses of demo seed 2 go as low as 0.59 (0.5th percentile 0.72), so
-          a gate at 0.7 would drop 0.4 % of correct poses there.
+          And the share of the 2D-3D correspondences those inliers must be (0 = off).
         type: number
         minimum: 0
         maximum: 1
@@ -1034,9 +1011,8 @@ properties:
       island_min_poses:
         description: >-
           A run of fewer accepted poses than this with a jump on both sides is rejected as
-          'isolated' (it left the trajectory and came back, which the speed filter allows after
-          a gap). 0 or 1 turns the filter off. Over demo seeds 1 and 2 and tiny seed 0 (5521
-          poses) the default removed all 5 poses more than 10 mm off and 1 correct pose.
+          'isolated' (it left the trajectory and came back, which the speed filter allows after a
+          gap). 0 or 1 turns the filter off.
         type: integer
         minimum: 0
         default: 4
@@ -1047,13 +1023,10 @@ properties:
         default: 0.5
       track_frames:
         description: >-
-          Between two frames localized in full (features, matching, PnP), up to this many
-          frames are localized by following the last pose's PnP inliers with Lucas-Kanade
-          optical flow (forward and back) and PnP on them; a frame whose track is lost goes
-          through the full path. 0 localizes every frame in full. On the demo's 8 queries at
-          320 px, 2 tracked 46 % of the frames and, with max_survivors 2 and
-          essential_max_iters 300, took stage 2 from 82 to 47 ms per frame on one core, pose
-          error mean 0.12-0.15 mm against 0.11-0.14 mm, every calyx classified as before.
+          Between two frames localized in full (features, matching, PnP), up to this many frames
+          are localized by following the last pose's PnP inliers with Lucas-Kanade optical flow
+          (forward and back) and PnP on them; a frame whose track is lost goes through the full
+          path. 0 localizes every frame in full.
         type: integer
         minimum: 0
         default: 2
@@ -1113,9 +1086,7 @@ properties:
       min_surround_share:
         description: >-
           The tip is inside the calyx whose wall most of those rays hit first, when that is more
-          than this share of them (at a calyx's mouth it is not). 0.4 rather than a majority:
-          from inside a shallow cup many rays leave through its mouth (demo seed 1 phantom A
-          calyx 5: visits had 0.1 s inside at 0.5).
+          than this share of them (at a calyx's mouth it is not).
         type: number
         exclusiveMinimum: 0
         maximum: 1
@@ -1149,29 +1120,22 @@ properties:
         default: 0.1
       min_dwell_s:
         description: >-
-          Mode `dwell` also needs the calyx in view this long (s). 2.5 s was the middle of the
-          gap between glances (<= 2.07 s) and visits (>= 3.07 s) on the demo (seed 7); on demo
-          seed 2 glances reach 2.47 s and visits start at 2.80 s, so the margin on the glance
-          side is small, and on seed 1 one glance stayed in view 3.6 s. Calibrate on annotated
-          videos of your own lab.
+          Mode `dwell` also needs the calyx in view this long (s). Calibrate it on annotated videos
+          of your own lab (docs/tuning.md).
         type: number
         minimum: 0
         default: 2.5
       min_inside_s:
         description: >-
           Mode `inside` also needs the scope tip inside the calyx this long (s; the visibility
-          stage's camera_inside). A glance looks in from the calyx's mouth and does not enter:
-          on demo seeds 1 and 3 (88 annotated calyces) glances had at most 0.33 s inside and
-          visits at least 1.0 s; 0.7 s is about the middle. Held out, seed 2 and seed 4's
-          phantom A each had one glance 0.9 s inside (64 calyces, 62 right).
+          stage's camera_inside). A glance looks in from the calyx's mouth and does not enter.
         type: number
         minimum: 0
         default: 0.7
       mode:
         description: >-
-          `paper`: score only; `dwell`: score and time in view; `inside`: score and time with
-          the scope inside the calyx. Time in view did not separate glances from visits on demo
-          seed 3 (glances in view up to 3.7 s, visits from 1.8 s); time inside did.
+          `paper`: score only; `dwell`: score and time in view; `inside`: score and time with the
+          scope inside the calyx.
         type: string
         enum: [paper, dwell, inside]
         default: inside
