@@ -439,3 +439,13 @@ def test_blurred_frames_are_those_the_renderer_smeared(cohort):
     assert 0 < got.sum() < len(got)
     with pytest.raises(ValueError, match=f"{path.name}.*frame {int(frames.max()) + 1}"):
         blurred_frames([int(frames.max()) + 1], path)
+
+
+def test_parse_seeds_reads_lists_and_inclusive_ranges():
+    from calyxcheck.synth import parse_seeds
+
+    assert parse_seeds("3") == [3]
+    assert parse_seeds("0-2, 7,9-10") == [0, 1, 2, 7, 9, 10]
+    for bad in ("5-2", "a", "1-"):
+        with pytest.raises(ValueError, match="seeds"):
+            parse_seeds(bad)

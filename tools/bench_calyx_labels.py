@@ -28,17 +28,10 @@ import numpy as np
 
 from calyxcheck.calyxlabels import compare_labels, label_calyces, qa_picture
 from calyxcheck.segmentation import LabelVolume, build_ct_mesh, read_label_volume
+from calyxcheck.synth import parse_seeds
 from calyxcheck.synth.anatomy import generate_anatomy
 from calyxcheck.synth.cohort import PRESETS
 from calyxcheck.synth.phantom import anatomy_label_volume
-
-
-def _seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def truth_volume(seed: int, preset: str) -> LabelVolume:
@@ -64,7 +57,7 @@ def main() -> int:
     print(f"{'anatomy':<18} {'true':>4} {'found':>5} {'min Dice':>8} {'mean Dice':>9} "
           f"{'split':>6} {'merged':>7} {'s':>5} {'peak MB':>7}")
     for preset in args.presets.split(","):
-        for seed in _seeds(args.seeds):
+        for seed in parse_seeds(args.seeds):
             vol = truth_volume(seed, preset)
             merged = LabelVolume((vol.labels > 0).astype(np.int32), vol.affine, {}, vol.path)
             t0 = time.perf_counter()

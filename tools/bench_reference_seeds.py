@@ -26,16 +26,10 @@ import sys
 import time
 from pathlib import Path
 
+from calyxcheck.synth import parse_seeds
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-
-
-def _seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def stage1_time(results: Path, phantom: str) -> dict:
@@ -117,7 +111,7 @@ def main() -> int:
     rows = []
     print(f"{'seed':>4} {'phantom':<12} {'reg.frac':>8} {'chamfer':>8} {'haus99':>7} "
           f"{'gt mean':>8} {'gt >3mm':>8} {'EM mean':>8} {'min/2000':>8}  result")
-    for seed in _seeds(args.seeds):
+    for seed in parse_seeds(args.seeds):
         for r in run_seed(args.out, seed, args.preset, args.cores, args.trainees, args.phantoms,
                           args.image_px):
             rows.append(r)

@@ -16,18 +16,11 @@ import sys
 import time
 
 from calyxcheck.registration import RegistrationError, register_to_mesh, similarity_parts
+from calyxcheck.synth import parse_seeds
 from calyxcheck.synth.anatomy import AnatomyParams
 from calyxcheck.synth.sfm_cloud import TINY, make_case, point_error_mm
 
 logger = logging.getLogger("bench_registration")
-
-
-def _seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def main() -> int:
@@ -45,7 +38,7 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     conf = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
     ok = 0
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds(args.seeds)
     for seed in seeds:
         ph, clean, sfm, T_true = make_case(
             seed, AnatomyParams() if args.full_anatomy else TINY, args.noise_mm, args.outliers,
