@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -653,7 +654,17 @@ def write_seg_nrrd(labelling: CalyxLabelling, path: str | os.PathLike) -> Path:
     with atomic_path(path) as tmp:
         # pynrrd picks the format from the name; the temporary name keeps the suffix
         nrrd.write(str(tmp), data, header, index_order="F")
+        _drop_write_time(tmp)
     return path
+
+
+def _drop_write_time(path: Path) -> None:
+    """Remove the ``# on <date> (GMT).`` comment pynrrd writes into a NRRD header, so that the
+    same labels give the same bytes (a rerun of the workflow is compared byte for byte)."""
+    raw = Path(path).read_bytes()
+    end = raw.find(b"\n\n")                   # the header ends at the first empty line
+    head = re.sub(rb"^# on [^\n]*\(GMT\)\.\n", b"", raw[:end + 1], count=1, flags=re.M)
+    Path(path).write_bytes(head + raw[end + 1:])
 
 
 def write_calyx_tsv(labelling: CalyxLabelling, path: str | os.PathLike,

@@ -94,6 +94,11 @@ def test_seg_nrrd_round_trip_keeps_labels_names_and_frame(tiny_labelled, tmp_pat
     np.testing.assert_allclose(back.affine, tiny_labelled.volume.affine, atol=1e-9)
     assert back.segment_names == tiny_labelled.volume.segment_names
     assert back.segment_names[1] == "pelvis"
+    # the same labels, the same bytes: a rerun of the workflow is compared byte for byte, and
+    # pynrrd stamps the writing time into the header
+    again = write_seg_nrrd(tiny_labelled, tmp_path / "again.seg.nrrd")
+    assert again.read_bytes() == path.read_bytes()
+    assert b"(GMT)" not in path.read_bytes()[:512]          # no writing time, in any second
 
 
 def test_an_edited_segmentation_is_used_as_given(tiny_labelled, tmp_path):
