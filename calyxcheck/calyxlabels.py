@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .ctio import LabelVolume, SegmentationError
+from .io import merge_conf
 
 __all__ = ["default_conf", "CenterlineTree", "CalyxLabelling", "label_calyces", "from_labels",
            "compare_labels",
@@ -142,6 +143,35 @@ def _largest_component(mask: np.ndarray, voxel_ml: float, name: str) -> np.ndarr
     return lab == keep
 
 
+def _voxel_graph(mask: np.ndarray, spacing: np.ndarray):
+    """The 26-connected graph of the True voxels of ``mask`` on a grid of ``spacing`` mm.
+
+    Returns ``idx`` (mask.shape int64: node of each True voxel, numbered in C order, else -1)
+    and lists of ``rows``, ``cols`` and ``wts`` arrays, one per neighbour offset: every edge once
+    (13 of the 26 offsets), its length in mm."""
+    idx = -np.ones(mask.shape, np.int64)
+    where = np.flatnonzero(mask.ravel())
+    idx.ravel()[where] = np.arange(len(where))
+    rows, cols, wts = [], [], []
+    for di in (0, 1):
+        for dj in (-1, 0, 1):
+            for dk in (-1, 0, 1):
+                if (di, dj, dk) <= (0, 0, 0):
+                    continue          # 13 of the 26 offsets: each edge once
+                a = idx[max(0, -di):mask.shape[0] - max(0, di),
+                        max(0, -dj):mask.shape[1] - max(0, dj),
+                        max(0, -dk):mask.shape[2] - max(0, dk)]
+                b = idx[max(0, di):mask.shape[0] + min(0, di) or None,
+                        max(0, dj):mask.shape[1] + min(0, dj) or None,
+                        max(0, dk):mask.shape[2] + min(0, dk) or None]
+                ok = (a >= 0) & (b >= 0)
+                rows.append(a[ok])
+                cols.append(b[ok])
+                wts.append(np.full(int(ok.sum()),
+                                   float(np.linalg.norm(np.array([di, dj, dk]) * spacing))))
+    return idx, rows, cols, wts
+
+
 # ----------------------------------------------------------------------------- the tree
 def _skeleton_teasar(sub: np.ndarray, spacing: np.ndarray, conf: dict, name: str):
     """TEASAR skeleton (kimimaro) of the (ni, nj, nk) bool ``sub`` on a grid of ``spacing`` mm:
@@ -216,18 +246,7 @@ def _skeleton_thinning(sub: np.ndarray, spacing: np.ndarray, conf: dict, name: s
     if len(pts) < 2:
         raise SegmentationError(f"{name}: the centreline of the lumen could not be built (the "
                                 "lumen is a few voxels wide or fewer)")
-    idx = -np.ones(skel.shape, np.int64)
-    idx[tuple(pts.T)] = np.arange(len(pts))
-    rows, cols, wts = [], [], []
-    for d in np.argwhere(np.ones((3, 3, 3), bool)) - 1:
-        if tuple(d) <= (0, 0, 0):
-            continue                    # 13 of the 26 offsets: each pair once
-        q = pts + d
-        j = idx[tuple(np.clip(q, 0, np.array(skel.shape) - 1).T)]
-        ok = (j >= 0) & np.all((q >= 0) & (q < skel.shape), axis=1)
-        rows.append(np.flatnonzero(ok))
-        cols.append(j[ok])
-        wts.append(np.full(int(ok.sum()), iso * float(np.linalg.norm(d))))
+    _, rows, cols, wts = _voxel_graph(skel, np.full(3, iso))
     n = len(pts)
     g = coo_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
     _, comp = connected_components(g, directed=False)
@@ -351,25 +370,8 @@ def _geodesic_owner(sub: np.ndarray, spacing: np.ndarray, src_vox: np.ndarray,
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import dijkstra
 
-    idx = -np.ones(sub.shape, np.int64)
-    where = np.flatnonzero(sub.ravel())
-    idx.ravel()[where] = np.arange(len(where))
-    n = len(where)
-    rows, cols, wts = [], [], []
-    for di in (0, 1):
-        for dj in (-1, 0, 1):
-            for dk in (-1, 0, 1):
-                if (di, dj, dk) <= (0, 0, 0):
-                    continue          # 13 of the 26 offsets: each edge once
-                a = idx[max(0, -di):sub.shape[0] - max(0, di), max(0, -dj):sub.shape[1] - max(0, dj),
-                        max(0, -dk):sub.shape[2] - max(0, dk)]
-                b = idx[max(0, di):sub.shape[0] + min(0, di) or None,
-                        max(0, dj):sub.shape[1] + min(0, dj) or None,
-                        max(0, dk):sub.shape[2] + min(0, dk) or None]
-                ok = (a >= 0) & (b >= 0)
-                rows.append(a[ok])
-                cols.append(b[ok])
-                wts.append(np.full(int(ok.sum()), float(np.linalg.norm(np.array([di, dj, dk]) * spacing))))
+    idx, rows, cols, wts = _voxel_graph(sub, spacing)
+    n = int(sub.sum())
     cell = np.clip(np.rint(src_vox).astype(np.int64), 0, np.array(sub.shape) - 1)
     src_node = idx[cell[:, 0], cell[:, 1], cell[:, 2]]
     ok = src_node >= 0
@@ -467,10 +469,7 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
         No foreground; a centreline tree with fewer than two terminal branches beyond the
         pelvis (the file named, with what was found).
     """
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ValueError(f"unknown calyx-label option(s): {', '.join(sorted(unknown))}")
+    conf = merge_conf(default_conf, conf, "calyx-label")
     t0 = time.perf_counter()
     name = vol.name
     mask = vol.labels > 0
@@ -519,8 +518,13 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
             f"{name}: only {len(branches)} calyx branch(es) own at least "
             f"{conf['min_calyx_ml']} mL of lumen: at least 2 calyces are needed. Label its "
             "calyces by hand (a calyx table)")
-    cents = np.array([lumen_mm[vlab == -(k + 1)].mean(axis=0) if (vlab == -(k + 1)).any()
-                      else tree.vertices[branches[k][0]] for k in range(len(branches))])
+    # each branch's voxel count and centroid in one pass (a branch with no voxel: its tip)
+    k_of = np.where(vlab < 0, -vlab - 1, len(branches))          # len(branches): pelvis
+    n_vox = np.bincount(k_of, minlength=len(branches) + 1)[:len(branches)]
+    sums = np.stack([np.bincount(k_of, weights=lumen_mm[:, d], minlength=len(branches) + 1)
+                     [:len(branches)] for d in range(3)], axis=1)
+    cents = np.array([sums[k] / n_vox[k] if n_vox[k] else tree.vertices[branches[k][0]]
+                      for k in range(len(branches))])
     order, names = _names(cents, lumen_mm[vlab < 0] if (vlab < 0).sum() >= 3 else lumen_mm)
     rank = np.empty(len(order), np.int64)
     rank[order] = np.arange(len(order))
@@ -534,12 +538,9 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
     out[lo_c[0]:hi_c[0], lo_c[1]:hi_c[1], lo_c[2]:hi_c[2]][sub] = vlab
     calyces = []
     for i, k in enumerate(order):
-        lab = PELVIS + 1 + i
-        on = vlab == lab
         path = branches[int(k)]
-        calyces.append({"label": lab, "name": names[i],
-                        "centroid_mm": lumen_mm[on].mean(axis=0) if on.any() else cents[int(k)],
-                        "volume_ml": float(on.sum()) * voxel_ml,
+        calyces.append({"label": PELVIS + 1 + i, "name": names[i], "centroid_mm": cents[int(k)],
+                        "volume_ml": float(n_vox[int(k)]) * voxel_ml,
                         "tip_mm": tree.vertices[path[0]],
                         "length_mm": _path_length(tree.vertices, path)})
     seg_names = {PELVIS: "pelvis", **{c["label"]: c["name"] for c in calyces}}

@@ -62,7 +62,7 @@ from .ctio import (  # re-exported: the readers were part of this module
     read_label_volume,
     read_surface_mesh,
 )
-from .io import atomic_path, atomic_write_parquet
+from .io import atomic_path, atomic_write_parquet, merge_conf
 
 __all__ = [
     "SegmentationError",
@@ -495,10 +495,7 @@ def main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
     """
     from . import calyxlabels
 
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ValueError(f"unknown mesh option(s): {', '.join(sorted(unknown))}")
+    conf = merge_conf(default_conf, conf, "mesh")
     surface = is_surface_mesh(ct_path)
     if surface:
         vol = read_surface_mesh(ct_path, space, float(conf["surface_voxel_mm"]),
