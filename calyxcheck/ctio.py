@@ -475,9 +475,10 @@ def read_surface_mesh(path: str | os.PathLike, space: str | None = None,
     index = MeshIndex.from_arrays(v, f, np.zeros(len(v), np.int32), [], name=str(path))
     ii = [lo[a] + voxel_mm * np.arange(shape[a]) for a in range(3)]
     inside = np.zeros(tuple(shape), bool)
+    gx, gy = np.meshgrid(ii[0], ii[1], indexing="ij")
+    pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
     for k in range(shape[2]):         # one slice at a time: memory stays O(ni * nj)
-        gx, gy = np.meshgrid(ii[0], ii[1], indexing="ij")
-        pts = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, ii[2][k])], axis=1)
+        pts[:, 2] = ii[2][k]
         inside[:, :, k] = index.inside(pts).reshape(gx.shape)
     affine = np.diag([voxel_mm, voxel_mm, voxel_mm, 1.0])
     affine[:3, 3] = lo
