@@ -47,6 +47,7 @@ import collections
 import logging
 import math
 import time
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
@@ -190,7 +191,32 @@ def _quality(wall: _Wall, pts: np.ndarray, conf: dict) -> dict:
 
 
 # ---------------------------------------------------------------------- structure
-def _structure(rec, rows: list[dict], conf: dict) -> dict:
+@dataclass
+class _Structure:
+    """A model's runs, breaks, segments and groups (:func:`_structure`); ids are ``rec``'s."""
+
+    runs: list[list[int]]           # each video's keyframes between breaks, in frame order
+    breaks: list[tuple[int, int]]   # (last image of a run, first of the next)
+    spikes: list[int]               # lone keyframes off the path: left out, deregistered
+    segments: list[list[int]]       # overlapping windows of the runs
+    seg_run: list[int]              # segment -> its run
+    img_segs: dict[int, list[tuple[int, float]]]   # image -> (segment, triangular weight)
+    pids: list[int]                 # 3D points observed by some run
+    obs: list[collections.Counter]  # per such point: observations per segment
+    centre: dict[int, np.ndarray]   # image -> (3,) camera centre, model frame
+    group_of_run: list[int]         # run -> its group (runs sharing enough points)
+    n_groups: int
+    run_points: collections.Counter  # run -> 3D points it observes
+
+    def run_index(self, iid: int) -> int:
+        """The run holding image ``iid``."""
+        for k, run in enumerate(self.runs):
+            if iid in run:
+                return k
+        raise KeyError(iid)
+
+
+def _structure(rec, rows: list[dict], conf: dict) -> _Structure:
     """Runs, segments, groups, breaks and the point -> segment bookkeeping."""
     name2id = {img.name: iid for iid, img in rec.images.items() if img.has_pose}
     centre = {iid: np.asarray(rec.images[iid].projection_center(), float) for iid in name2id.values()}
@@ -292,9 +318,9 @@ def _structure(rec, rows: list[dict], conf: dict) -> dict:
             parent[find(a)] = find(b)
     roots = sorted({find(k) for k in range(len(runs))})
     group_of_run = [roots.index(find(k)) for k in range(len(runs))]
-    return {"runs": runs, "breaks": breaks, "spikes": spikes, "segments": segments, "seg_run": seg_run,
-            "img_segs": dict(img_segs), "pids": pids, "obs": obs, "centre": centre,
-            "group_of_run": group_of_run, "n_groups": len(roots), "run_points": run_pts}
+    return _Structure(runs=runs, breaks=breaks, spikes=spikes, segments=segments, seg_run=seg_run,
+                      img_segs=dict(img_segs), pids=pids, obs=obs, centre=centre,
+                      group_of_run=group_of_run, n_groups=len(roots), run_points=run_pts)
 
 
 # ---------------------------------------------------------------------- anchored ICP
@@ -425,12 +451,48 @@ def largest_run_points(rec, keyframes_table, conf: dict | None = None) -> tuple[
     0.44 mm from the truth): a start for the piecewise correction, which places the rest."""
     conf = merge_conf(DEFAULT_CONF, conf, "refine")
     st = _structure(rec, _keyframe_rows(keyframes_table), conf)
-    if not st["runs"]:
+    if not st.runs:
         return np.zeros((0, 3)), 0
-    run = set(max(st["runs"], key=len))
+    run = set(max(st.runs, key=len))
     pts = [p.xyz for p in rec.points3D.values()
            if 2 * sum(el.image_id in run for el in p.track.elements) >= p.track.length()]
     return np.asarray(pts, float).reshape(-1, 3), len(run)
+
+
+@dataclass
+class _Piecewise:
+    """What the phases of :func:`refine_piecewise` share, filled in phase by phase.
+
+    Image ids and 3D point ids are ``rec``'s; transforms are (4, 4) similarities from the
+    input model's frame (CT mm after the global similarity) to the corrected one.
+    """
+
+    conf: dict
+    rng: np.random.Generator
+    wall: _Wall
+    mesh_vertices: np.ndarray       # (m, 3) float, mm
+    mesh_faces: np.ndarray          # (k, 3) int
+    st: _Structure
+    report: dict
+    seg_group: list[int]            # segment -> its group
+    # _wall_points
+    good: set[int] = field(default_factory=set)     # point ids used against the wall
+    xyz: dict[int, np.ndarray] = field(default_factory=dict)   # point id -> (3,), uncorrected
+    Xs: list[np.ndarray] = field(default_factory=list)   # segment -> (n, 3) thinned wall points
+    # _register_anchor
+    gpts: dict[int, np.ndarray] = field(default_factory=dict)   # group -> (n, 3) wall points
+    T_group: list[np.ndarray] = field(default_factory=list)     # group -> its correction
+    anchor: int = -1                # the largest group
+    s_ref: float = 1.0              # the anchor's correction's scale
+    # _runs_without_wall, _place_groups: images deregistered
+    unplaced: list[int] = field(default_factory=list)
+    weak: set[int] = field(default_factory=set)     # those of runs without wall points
+    # _refine_segments
+    T_seg: list[np.ndarray] = field(default_factory=list)      # segment -> its correction
+
+    @property
+    def nseg(self) -> int:
+        return len(self.st.segments)
 
 
 def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, keyframes_table,
@@ -455,52 +517,90 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
     report : dict
         Structure (runs, breaks, groups, segments), the placement of each group, per-segment
         scales, iterations, wall quality before and after, run time.
+
+    The phases, in order (the module docstring says what each does): :func:`_structure`,
+    :func:`_wall_points`, :func:`_register_anchor`, :func:`_runs_without_wall`,
+    :func:`_place_groups`, :func:`_refine_segments`, :func:`_apply_corrections`,
+    :func:`_repair_points` and, with ``bundle_adjust``, :func:`_bundle_adjust`.
     """
     t0 = time.perf_counter()
     conf = merge_conf(DEFAULT_CONF, conf, "refine")
-    rng = np.random.default_rng(int(conf["seed"]))
-    wall = _Wall(mesh_vertices, mesh_faces)
-    rows = _keyframe_rows(keyframes_table)
-    st = _structure(rec, rows, conf)
-    segments, img_segs, centre = st["segments"], st["img_segs"], st["centre"]
-    nseg = len(segments)
+    st = _structure(rec, _keyframe_rows(keyframes_table), conf)
+    nseg = len(st.segments)
     if nseg == 0:
         raise ValueError("no registered keyframe of the table is in the model")
-    seg_group = [st["group_of_run"][st["seg_run"][j]] for j in range(nseg)]
+    p = _Piecewise(conf=conf, rng=np.random.default_rng(int(conf["seed"])),
+                   wall=_Wall(mesh_vertices, mesh_faces), mesh_vertices=mesh_vertices,
+                   mesh_faces=mesh_faces, st=st, report={},
+                   seg_group=[st.group_of_run[st.seg_run[j]] for j in range(nseg)])
+    _wall_points(rec, p)
+    _register_anchor(p)
+    _runs_without_wall(p)
+    if conf["place_groups"]:
+        _place_groups(p)
+    else:
+        p.T_group = [p.T_group[p.anchor].copy() for _ in range(st.n_groups)]
+    _refine_segments(p)
+    _apply_corrections(rec, p)
+    _repair_points(rec, p)
+    if conf["bundle_adjust"]:
+        _bundle_adjust(rec, p)
+    report, before = p.report, p.report["before"]
+    after_pts = np.array([rec.points3D[q].xyz for q in p.good
+                          if q in p.xyz and rec.exists_point3D(q)]).reshape(-1, 3)
+    report["after"] = _quality(p.wall, after_pts, conf)
+    report["runtime_s"] = time.perf_counter() - t0
+    logger.info("piecewise refinement: %d runs, %d breaks, %d lone keyframes left out, %d groups, "
+                "%d segments, %d iterations; fitness %.3f -> %.3f, outside %.3f -> %.3f, %.1f s",
+                report["n_runs"], report["n_breaks"], report["n_spikes"], report["n_groups"], nseg,
+                report["iterations"], before["fitness"],
+                report["after"]["fitness"], before["outside_fraction"],
+                report["after"]["outside_fraction"], report["runtime_s"])
+    return rec, report
 
-    # wall points per segment (majority), thinned
-    good = {pid for pid, p in rec.points3D.items()
-            if p.track.length() >= conf["min_track"] and p.error <= conf["max_error_px"]}
-    xyz = {pid: np.asarray(rec.points3D[pid].xyz, float) for pid in st["pids"]}
-    seg_pts: list[list[int]] = [[] for _ in range(nseg)]
-    for pid, cnt in zip(st["pids"], st["obs"]):
-        if pid in good:
+
+def _wall_points(rec, p: _Piecewise) -> None:
+    """The 3D points held against the wall: tracks of ``min_track`` or more within
+    ``max_error_px``, each given to the segment that observes it most, thinned per segment to
+    one per ``voxel_mm`` and at most ``max_points_per_segment`` (``p.good``, ``p.xyz``,
+    ``p.Xs``); the wall quality before the correction and the structure go into the report."""
+    conf, st = p.conf, p.st
+    p.good = {pid for pid, pt in rec.points3D.items()
+              if pt.track.length() >= conf["min_track"] and pt.error <= conf["max_error_px"]}
+    p.xyz = {pid: np.asarray(rec.points3D[pid].xyz, float) for pid in st.pids}
+    seg_pts: list[list[int]] = [[] for _ in range(p.nseg)]
+    for pid, cnt in zip(st.pids, st.obs):
+        if pid in p.good:
             seg_pts[cnt.most_common(1)[0][0]].append(pid)
-    Xs = []
-    for j in range(nseg):
-        P = np.array([xyz[p] for p in seg_pts[j]]).reshape(-1, 3)
+    p.Xs = []
+    for j in range(p.nseg):
+        P = np.array([p.xyz[q] for q in seg_pts[j]]).reshape(-1, 3)
         if len(P):
             P = voxel_subsample(P, conf["voxel_mm"])
         if len(P) > conf["max_points_per_segment"]:
-            P = P[rng.choice(len(P), int(conf["max_points_per_segment"]), replace=False)]
-        Xs.append(P)
-    all_good = np.array([xyz[p] for p in good if p in xyz]).reshape(-1, 3)
-    before = _quality(wall, all_good, conf)
-    report = {"n_runs": len(st["runs"]), "run_lengths": [len(r) for r in st["runs"]],
-              "n_breaks": len(st["breaks"]), "n_spikes": len(st["spikes"]),
-              "n_groups": st["n_groups"], "n_segments": nseg,
-              "before": before}
+            P = P[p.rng.choice(len(P), int(conf["max_points_per_segment"]), replace=False)]
+        p.Xs.append(P)
+    all_good = np.array([p.xyz[q] for q in p.good if q in p.xyz]).reshape(-1, 3)
+    p.report.update({"n_runs": len(st.runs), "run_lengths": [len(r) for r in st.runs],
+                     "n_breaks": len(st.breaks), "n_spikes": len(st.spikes),
+                     "n_groups": st.n_groups, "n_segments": p.nseg,
+                     "before": _quality(p.wall, all_good, conf)})
 
-    # ---- groups: anchor re-registration and placement
-    T_group = [np.eye(4) for _ in range(st["n_groups"])]
+
+def _register_anchor(p: _Piecewise) -> None:
+    """Every group's correction starts as the identity; the largest group (the anchor) is
+    registered to the mesh again on its own points where its input fit is poor
+    (``reregister_anchor``), keeping the input's similarity if that fails."""
+    conf, report = p.conf, p.report
+    p.T_group = [np.eye(4) for _ in range(p.st.n_groups)]
     gpts = collections.defaultdict(list)
-    for j in range(nseg):
-        gpts[seg_group[j]].append(Xs[j])
-    gpts = {g: np.concatenate(v) for g, v in gpts.items()}
-    anchor = max(gpts, key=lambda g: len(gpts[g]))
+    for j in range(p.nseg):
+        gpts[p.seg_group[j]].append(p.Xs[j])
+    p.gpts = {g: np.concatenate(v) for g, v in gpts.items()}
+    anchor = p.anchor = max(p.gpts, key=lambda g: len(p.gpts[g]))
     report["anchor_group"] = int(anchor)
     redo = conf["reregister_anchor"]
-    q_anchor = _quality(wall, gpts[anchor], conf)
+    q_anchor = _quality(p.wall, p.gpts[anchor], conf)
     if redo == "auto":
         redo = (q_anchor["fitness"] < conf["reregister_below_fitness"]
                 or q_anchor["outside_fraction"] > conf["reregister_above_outside"])
@@ -509,143 +609,155 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
         reg_conf = {"min_fitness": 0.0, "max_rmse_mm": 1e9, "max_outside_fraction": 1.0,
                     **conf["registration"]}
         try:
-            res = register_to_mesh(gpts[anchor], mesh_vertices, mesh_faces, reg_conf,
+            res = register_to_mesh(p.gpts[anchor], p.mesh_vertices, p.mesh_faces, reg_conf,
                                    seed=int(conf["seed"]))
-            T_group[anchor] = np.asarray(res["ct_from_sfm"], float)
+            p.T_group[anchor] = np.asarray(res["ct_from_sfm"], float)
             report["anchor_registration"] = {k: v for k, v in res.items() if k != "ct_from_sfm"}
         except RegistrationError as exc:   # keep the input's global similarity
             report["anchor_registration"] = {"error": str(exc)}
-    s_ref = similarity_parts(T_group[anchor])[0]
-
-    placed = {anchor}
+    p.s_ref = similarity_parts(p.T_group[anchor])[0]
     report["placement"] = {}
-    # images deregistered: runs without wall points, short runs (runs_as_groups), small
-    # unconnected groups
-    unplaced: list[int] = []
-    # A run with fewer than min_points wall points of its own gets no wall term in the joint
-    # refinement and shares no camera with another run: only its breaks -- where the model
-    # is wrong -- and the prior hold it, so it stays where the global similarity put it
-    # (paper seed 1 with mapping_stride 4: ref1's first two keyframes, 35 mm from the truth;
-    # their points are mostly the next run's). Deregistered, unless no run has wall points.
-    run_wall = [0] * len(st["runs"])
-    for j in range(nseg):
-        run_wall[st["seg_run"][j]] += len(Xs[j])
-    without = [k for k, n in enumerate(run_wall) if n < conf["min_points"]]
+
+
+def _runs_without_wall(p: _Piecewise) -> None:
+    """Deregister the runs with fewer than ``min_points`` wall points of their own (``p.weak``),
+    unless no run has that many.
+
+    Such a run gets no wall term in the joint refinement and shares no camera with another
+    run: only its breaks -- where the model is wrong -- and the prior hold it, so it stays
+    where the global similarity put it (paper seed 1 with mapping_stride 4: ref1's first two
+    keyframes, 35 mm from the truth; their points are mostly the next run's)."""
+    st = p.st
+    run_wall = [0] * len(st.runs)
+    for j in range(p.nseg):
+        run_wall[st.seg_run[j]] += len(p.Xs[j])
+    without = [k for k, n in enumerate(run_wall) if n < p.conf["min_points"]]
     if len(without) == len(run_wall):
         without = []
     for k in without:
-        unplaced += st["runs"][k]
-    report["runs_without_wall_points"] = [len(st["runs"][k]) for k in without]   # their keyframes
-    weak = set(unplaced)
-    if conf["place_groups"]:
-        # per good point: observations per group (a group's segments), for the shared-point anchors
-        pt_groups = []
-        for pid, cnt in zip(st["pids"], st["obs"]):
-            if pid not in good:
-                continue
-            gc = collections.Counter()
-            for j, n in cnt.items():
-                gc[seg_group[j]] += n
-            if len(gc) > 1:
-                pt_groups.append((xyz[pid], gc))
-        pending = set(range(st["n_groups"])) - placed
-        if conf["runs_as_groups"]:
-            # a short run alone fits the wall in the wrong place as well as in the right one
-            # (demo seed 0 phantom A: ref2's last 13 keyframes, placed 6.9 mm off, and the break
-            # terms then pulled the end of the run before them 3-9 mm off): deregistered
-            for k, run in enumerate(st["runs"]):
-                g = st["group_of_run"][k]
-                if len(run) < conf["min_run_keyframes"] and g != anchor:
-                    unplaced += [i for i in run if i not in weak]
-                    pending.discard(g)
-                    T_group[g] = T_group[anchor].copy()
-                    report["placement"][int(g)] = {"short_run_deregistered": len(run)}
-        # group -> (anchors: counts and the placed groups they come from, wall score, kind, T, info)
-        tried: dict[int, tuple] = {}
-        while pending:
-            # every pending group placed from what is placed now (again only where its
-            # anchors changed); the best fit to the wall is kept first. Placed in a fixed order
-            # instead, ref2's second run of demo seed 0 phantom A went before ref1's run at
-            # the same calyx and, from its one break, 61 deg off, fitness 0.59
-            for g in sorted(pending):
-                if len(gpts.get(g, ())) < conf["min_points"]:
-                    continue
-                b_src, b_dst, b_from = [], [], set()
-                for a, b in st["breaks"]:
-                    if a in weak or b in weak:
-                        continue
-                    ga = st["group_of_run"][_run_index(st, a)]
-                    gb = st["group_of_run"][_run_index(st, b)]
-                    for me, other, im_me, im_other in ((ga, gb, a, b), (gb, ga, b, a)):
-                        if me == g and other in placed:
-                            b_src.append(centre[im_me])
-                            b_dst.append(apply_similarity(T_group[other], centre[im_other][None])[0])
-                            b_from.add(other)
-                # 3D points this group and a placed one both observe: one place in reality,
-                # so the correction must map them where the placed group's does (ref2's runs
-                # have no break to ref1's; demo seed 0 phantom B)
-                p_src, p_dst, p_from = [], [], set()
-                for x, gc in pt_groups:
-                    if g in gc:
-                        h = max((h for h in gc if h in placed), key=lambda h: gc[h], default=None)
-                        if h is not None:
-                            p_src.append(x)
-                            p_dst.append(apply_similarity(T_group[h], x[None])[0])
-                            p_from.add(h)
-                if len(p_src) < conf["place_min_shared_points"]:
-                    p_src, p_dst, p_from = [], [], set()
-                # the same counts can come from other groups (a shared point goes to the placed
-                # group that observes it most, which a newly placed group can be): placed again
-                key = (len(b_src), len(p_src), frozenset(b_from), frozenset(p_from))
-                if key[:2] == (0, 0) or (g in tried and tried[g][0] == key):
-                    continue
-                if len(p_src) > conf["place_points"]:
-                    keep = rng.choice(len(p_src), int(conf["place_points"]), replace=False)
-                    p_src, p_dst = [p_src[k] for k in keep], [p_dst[k] for k in keep]
-                # each kind of anchor on its own, the better fit to the wall kept: mixed, the
-                # points seen across a break (the ones the mapper got wrong there) pulled ref1's
-                # second run of demo seed 0 phantom B 40 % outside the lumen
-                fits = []
-                for kind, a_src, a_dst in (("breaks", b_src, b_dst), ("shared_points", p_src, p_dst)):
-                    if not a_src:
-                        continue
-                    T, info = _place_group(wall, gpts[g], np.array(a_src), np.array(a_dst),
-                                           T_group[anchor], s_ref, conf, rng)
-                    if T is not None:
-                        fits.append((info["median_distance_mm"]
-                                     + conf["outside_weight_mm"] * info["outside_fraction"], kind, T, info))
-                if fits:
-                    score, kind, T, info = min(fits, key=lambda f: f[0])
-                    info = {**info, "wall_scores": {f[1]: round(f[0], 3) for f in fits}}
-                else:              # every hypothesis collapsed: the anchor's correction
-                    score, kind, T, info = math.inf, None, T_group[anchor].copy(), {"collapsed": True}
-                tried[g] = (key, score, kind, T, info)
-            ready = [g for g in pending if g in tried]
-            if not ready:      # unconnected groups: the anchor's correction
-                for g in pending:
-                    T_group[g] = T_group[anchor].copy()
-                    report["placement"][int(g)] = {"unconnected": True}
-                    if len(gpts.get(g, ())) < conf["min_points"]:
-                        # too few points to place and nothing to place them by (demo seed 0
-                        # phantom B: a run of one keyframe, 224 mm off): deregistered
-                        unplaced += [iid for k, run in enumerate(st["runs"])
-                                     if st["group_of_run"][k] == g for iid in run if iid not in weak]
-                break
-            g = min(ready, key=lambda g: (tried[g][1], g))
-            (n_b, n_p, _, _), _, kind, T, info = tried[g]
-            T_group[g] = T
-            report["placement"][int(g)] = {**info, "anchors": kind, "n_breaks": n_b,
-                                           "n_shared_points": n_p, "order": len(placed) - 1,
-                                           "scale": similarity_parts(T)[0]}
-            placed.add(g)
-            pending.discard(g)
-    else:
-        for g in range(st["n_groups"]):
-            T_group[g] = T_group[anchor].copy()
+        p.unplaced += st.runs[k]
+    p.report["runs_without_wall_points"] = [len(st.runs[k]) for k in without]   # their keyframes
+    p.weak = set(p.unplaced)
 
-    # ---- joint segment refinement
-    T_seg = [T_group[seg_group[j]].copy() for j in range(nseg)]
-    seg_cams = [np.array([centre[i] for i in seg]) for seg in segments]
+
+def _place_groups(p: _Piecewise) -> None:
+    """Place every group but the anchor, best fit to the wall first, from its breaks to placed
+    groups or the 3D points it shares with them (:func:`_place_group`); groups nothing
+    connects take the anchor's correction, and are deregistered when too small to place."""
+    conf, st, report, weak = p.conf, p.st, p.report, p.weak
+    T_group, anchor, centre = p.T_group, p.anchor, st.centre
+    placed = {anchor}
+    # per good point: observations per group (a group's segments), for the shared-point anchors
+    pt_groups = []
+    for pid, cnt in zip(st.pids, st.obs):
+        if pid not in p.good:
+            continue
+        gc = collections.Counter()
+        for j, n in cnt.items():
+            gc[p.seg_group[j]] += n
+        if len(gc) > 1:
+            pt_groups.append((p.xyz[pid], gc))
+    pending = set(range(st.n_groups)) - placed
+    if conf["runs_as_groups"]:
+        # a short run alone fits the wall in the wrong place as well as in the right one
+        # (demo seed 0 phantom A: ref2's last 13 keyframes, placed 6.9 mm off, and the break
+        # terms then pulled the end of the run before them 3-9 mm off): deregistered
+        for k, run in enumerate(st.runs):
+            g = st.group_of_run[k]
+            if len(run) < conf["min_run_keyframes"] and g != anchor:
+                p.unplaced += [i for i in run if i not in weak]
+                pending.discard(g)
+                T_group[g] = T_group[anchor].copy()
+                report["placement"][int(g)] = {"short_run_deregistered": len(run)}
+    # group -> (anchors: counts and the placed groups they come from, wall score, kind, T, info)
+    tried: dict[int, tuple] = {}
+    while pending:
+        # every pending group placed from what is placed now (again only where its
+        # anchors changed); the best fit to the wall is kept first. Placed in a fixed order
+        # instead, ref2's second run of demo seed 0 phantom A went before ref1's run at
+        # the same calyx and, from its one break, 61 deg off, fitness 0.59
+        for g in sorted(pending):
+            if len(p.gpts.get(g, ())) < conf["min_points"]:
+                continue
+            b_src, b_dst, b_from = [], [], set()
+            for a, b in st.breaks:
+                if a in weak or b in weak:
+                    continue
+                ga = st.group_of_run[st.run_index(a)]
+                gb = st.group_of_run[st.run_index(b)]
+                for me, other, im_me, im_other in ((ga, gb, a, b), (gb, ga, b, a)):
+                    if me == g and other in placed:
+                        b_src.append(centre[im_me])
+                        b_dst.append(apply_similarity(T_group[other], centre[im_other][None])[0])
+                        b_from.add(other)
+            # 3D points this group and a placed one both observe: one place in reality,
+            # so the correction must map them where the placed group's does (ref2's runs
+            # have no break to ref1's; demo seed 0 phantom B)
+            p_src, p_dst, p_from = [], [], set()
+            for x, gc in pt_groups:
+                if g in gc:
+                    h = max((h for h in gc if h in placed), key=lambda h: gc[h], default=None)
+                    if h is not None:
+                        p_src.append(x)
+                        p_dst.append(apply_similarity(T_group[h], x[None])[0])
+                        p_from.add(h)
+            if len(p_src) < conf["place_min_shared_points"]:
+                p_src, p_dst, p_from = [], [], set()
+            # the same counts can come from other groups (a shared point goes to the placed
+            # group that observes it most, which a newly placed group can be): placed again
+            key = (len(b_src), len(p_src), frozenset(b_from), frozenset(p_from))
+            if key[:2] == (0, 0) or (g in tried and tried[g][0] == key):
+                continue
+            if len(p_src) > conf["place_points"]:
+                keep = p.rng.choice(len(p_src), int(conf["place_points"]), replace=False)
+                p_src, p_dst = [p_src[k] for k in keep], [p_dst[k] for k in keep]
+            # each kind of anchor on its own, the better fit to the wall kept: mixed, the
+            # points seen across a break (the ones the mapper got wrong there) pulled ref1's
+            # second run of demo seed 0 phantom B 40 % outside the lumen
+            fits = []
+            for kind, a_src, a_dst in (("breaks", b_src, b_dst), ("shared_points", p_src, p_dst)):
+                if not a_src:
+                    continue
+                T, info = _place_group(p.wall, p.gpts[g], np.array(a_src), np.array(a_dst),
+                                       T_group[anchor], p.s_ref, conf, p.rng)
+                if T is not None:
+                    fits.append((info["median_distance_mm"]
+                                 + conf["outside_weight_mm"] * info["outside_fraction"], kind, T, info))
+            if fits:
+                score, kind, T, info = min(fits, key=lambda f: f[0])
+                info = {**info, "wall_scores": {f[1]: round(f[0], 3) for f in fits}}
+            else:              # every hypothesis collapsed: the anchor's correction
+                score, kind, T, info = math.inf, None, T_group[anchor].copy(), {"collapsed": True}
+            tried[g] = (key, score, kind, T, info)
+        ready = [g for g in pending if g in tried]
+        if not ready:      # unconnected groups: the anchor's correction
+            for g in pending:
+                T_group[g] = T_group[anchor].copy()
+                report["placement"][int(g)] = {"unconnected": True}
+                if len(p.gpts.get(g, ())) < conf["min_points"]:
+                    # too few points to place and nothing to place them by (demo seed 0
+                    # phantom B: a run of one keyframe, 224 mm off): deregistered
+                    p.unplaced += [iid for k, run in enumerate(st.runs)
+                                   if st.group_of_run[k] == g for iid in run if iid not in weak]
+            break
+        g = min(ready, key=lambda g: (tried[g][1], g))
+        (n_b, n_p, _, _), _, kind, T, info = tried[g]
+        T_group[g] = T
+        report["placement"][int(g)] = {**info, "anchors": kind, "n_breaks": n_b,
+                                       "n_shared_points": n_p, "order": len(placed) - 1,
+                                       "scale": similarity_parts(T)[0]}
+        placed.add(g)
+        pending.discard(g)
+
+
+def _refine_segments(p: _Piecewise) -> None:
+    """Every segment's correction ``p.T_seg[j]``, started from its group's and refined jointly
+    (Jacobi iterations of weighted Umeyama) on its wall points, the cameras it shares with
+    overlapping segments, the cameras across its breaks and a weak prior."""
+    conf, st, report = p.conf, p.st, p.report
+    centre, img_segs, Xs, nseg = st.centre, st.img_segs, p.Xs, p.nseg
+    T_seg = [p.T_group[p.seg_group[j]].copy() for j in range(nseg)]
+    seg_cams = [np.array([centre[i] for i in seg]) for seg in st.segments]
     shared = [[] for _ in range(nseg)]          # (image id, other segment)
     for iid, lst in img_segs.items():
         for j, _ in lst:
@@ -653,20 +765,20 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                 if j != k:
                     shared[j].append((iid, k))
     brk = [[] for _ in range(nseg)]             # (my image, other image, its segments)
-    gone = set(unplaced)
-    for a, b in st["breaks"]:
+    gone = set(p.unplaced)
+    for a, b in st.breaks:
         if a in gone or b in gone:
             continue
         for me, other in ((a, b), (b, a)):
             for j, _ in img_segs[me]:
                 brk[j].append((me, other))
     if conf["segment_scales_search"]:
-        report["segment_search"] = _search_segment_scales(wall, Xs, T_seg, seg_cams, conf)
+        report["segment_search"] = _search_segment_scales(p.wall, Xs, T_seg, seg_cams, conf)
     n_iter, moved = 0, math.inf
     for n_iter in range(1, int(conf["iterations"]) + 1):
         Y = [apply_similarity(T_seg[j], Xs[j]) for j in range(nseg)]
         sizes = [len(y) for y in Y]
-        cp_all = wall.closest(np.concatenate(Y)) if sum(sizes) else np.zeros((0, 3))
+        cp_all = p.wall.closest(np.concatenate(Y)) if sum(sizes) else np.zeros((0, 3))
         cps = np.split(cp_all, np.cumsum(sizes)[:-1])
         new = []
         for j in range(nseg):
@@ -698,7 +810,7 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
                 T_new = weighted_umeyama(np.concatenate(src), np.concatenate(dst),
                                          np.concatenate(ww))
                 s = similarity_parts(T_new)[0]
-                if not 0.5 * s_ref < s < 2.0 * s_ref:
+                if not 0.5 * p.s_ref < s < 2.0 * p.s_ref:
                     T_new = T_seg[j]
             except ValueError:
                 T_new = T_seg[j]
@@ -709,52 +821,68 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
         T_seg = new
         if moved < conf["tolerance_mm"]:
             break
+    p.T_seg = T_seg
     report["iterations"] = n_iter
     report["last_move_mm"] = moved
     report["segment_scales"] = [round(similarity_parts(T)[0], 4) for T in T_seg]
 
-    # ---- apply
+
+def _apply_corrections(rec, p: _Piecewise) -> None:
+    """Deregister the lone and unplaceable keyframes; move every other image by the blend of
+    its segments' corrections (triangular weights) and every 3D point by the blend over the
+    segments of its majority's group that observe it (observation counts)."""
     import pycolmap
-    for iid in st["spikes"] + unplaced:  # off the path (_structure), or unplaceable
+
+    st, T_seg = p.st, p.T_seg
+    for iid in st.spikes + p.unplaced:  # off the path (_structure), or unplaceable
         rec.deregister_frame(rec.images[iid].frame_id)   # (points left on one image go too)
-    report["n_unplaced"] = len(unplaced)
-    for iid, lst in img_segs.items():
+    p.report["n_unplaced"] = len(p.unplaced)
+    gone = set(p.unplaced)
+    for iid, lst in st.img_segs.items():
         if iid in gone:
             continue
         img = rec.images[iid]
         ws = np.array([w for _, w in lst])
         ws = ws / ws.sum()
         parts = [similarity_parts(T_seg[j]) for j, _ in lst]
-        Rb = Rotation.from_matrix(np.array([p[1] for p in parts])).mean(weights=ws).as_matrix()
-        c_new = sum(w * apply_similarity(T_seg[j], centre[iid][None])[0] for (j, _), w in zip(lst, ws))
+        Rb = Rotation.from_matrix(np.array([q[1] for q in parts])).mean(weights=ws).as_matrix()
+        c_new = sum(w * apply_similarity(T_seg[j], st.centre[iid][None])[0]
+                    for (j, _), w in zip(lst, ws))
         cfw = img.cam_from_world()
         R_c = np.asarray(cfw.rotation.matrix())
         R_new = R_c @ Rb.T
         t_new = -R_new @ c_new
         img.frame.set_cam_from_world(img.camera_id,
                                      pycolmap.Rigid3d(pycolmap.Rotation3d(R_new), t_new))
-    for pid, cnt in zip(st["pids"], st["obs"]):
+    for pid, cnt in zip(st.pids, st.obs):
         if not rec.exists_point3D(pid):
             continue
-        g = seg_group[cnt.most_common(1)[0][0]]      # blend within the majority's group only
-        cnt = {j: n for j, n in cnt.items() if seg_group[j] == g}
+        g = p.seg_group[cnt.most_common(1)[0][0]]      # blend within the majority's group only
+        cnt = {j: n for j, n in cnt.items() if p.seg_group[j] == g}
         tot = sum(cnt.values())
-        x = xyz[pid][None]
+        x = p.xyz[pid][None]
         rec.points3D[pid].xyz = sum(n * apply_similarity(T_seg[j], x)[0] for j, n in cnt.items()) / tot
     rec.update_point_3d_errors()
-    # points whose blend reprojects off some of their observations: seen across a break, or by
-    # segments whose corrections disagree there. Deleting them emptied whole stretches of
-    # demo seed 3 phantom B (2-17 of 160-420 points left in some keyframes), where query frames
-    # then found no match. Instead the point is put where one observing segment's correction
-    # maps it, the one that keeps most observations within the bound, and the others are cut
-    # from its track; a point no segment can place on split_min_observations of them goes.
+
+
+def _repair_points(rec, p: _Piecewise) -> None:
+    """Points whose blend reprojects worse than ``max_error_after_px`` on some observations:
+    re-placed by one observing segment's correction (:func:`_split_track`), or deleted.
+
+    Such points are seen across a break, or by segments whose corrections disagree there.
+    Deleting them all emptied whole stretches of demo seed 3 phantom B (2-17 of 160-420 points
+    left in some keyframes), where query frames then found no match. Instead the point is put
+    where one observing segment's correction maps it, the one that keeps most observations
+    within the bound, and the others are cut from its track; a point no segment can place on
+    ``split_min_observations`` of them goes."""
+    conf, st, report = p.conf, p.st, p.report
     thr = float(conf["max_error_after_px"])
-    bad = [k for k, pid in enumerate(st["pids"])
+    bad = [k for k, pid in enumerate(st.pids)
            if rec.exists_point3D(pid) and not rec.points3D[pid].error <= thr]
     n_split = n_dropped = n_deleted = 0
     for k in bad:
-        pid = st["pids"][k]
-        cut = (_split_track(rec, pid, [T_seg[j] for j in st["obs"][k]], xyz[pid], thr,
+        pid = st.pids[k]
+        cut = (_split_track(rec, pid, [p.T_seg[j] for j in st.obs[k]], p.xyz[pid], thr,
                             int(conf["split_min_observations"]))
                if conf["split_tracks"] else None)
         if cut is not None:
@@ -764,36 +892,28 @@ def refine_piecewise(rec, mesh_vertices: np.ndarray, mesh_faces: np.ndarray, key
             rec.delete_point3D(pid)
             n_deleted += 1
     rec.update_point_3d_errors()
-    report["n_points_checked"] = len(st["pids"])
+    report["n_points_checked"] = len(st.pids)
     report["n_points_inconsistent"] = len(bad)
     report["n_points_split"] = n_split
     report["n_observations_dropped"] = n_dropped
     report["n_points_deleted"] = n_deleted
     report["reprojection_px_after_correction"] = float(rec.compute_mean_reprojection_error())
 
-    if conf["bundle_adjust"]:
-        opts = pycolmap.BundleAdjustmentOptions()
-        opts.refine_focal_length = False
-        opts.refine_principal_point = False
-        opts.refine_extra_params = False
-        opts.print_summary = False
-        opts.ceres.solver_options.max_num_iterations = int(conf["ba_iterations"])
-        opts.ceres.solver_options.num_threads = int(conf["num_threads"])
-        pycolmap.bundle_adjustment(rec, opts)
-        rec.update_point_3d_errors()
-        report["reprojection_px_after_ba"] = float(rec.compute_mean_reprojection_error())
 
-    after_pts = np.array([rec.points3D[p].xyz for p in good
-                          if p in xyz and rec.exists_point3D(p)]).reshape(-1, 3)
-    report["after"] = _quality(wall, after_pts, conf)
-    report["runtime_s"] = time.perf_counter() - t0
-    logger.info("piecewise refinement: %d runs, %d breaks, %d lone keyframes left out, %d groups, "
-                "%d segments, %d iterations; fitness %.3f -> %.3f, outside %.3f -> %.3f, %.1f s",
-                report["n_runs"], report["n_breaks"], report["n_spikes"], report["n_groups"], nseg,
-                n_iter, before["fitness"],
-                report["after"]["fitness"], before["outside_fraction"],
-                report["after"]["outside_fraction"], report["runtime_s"])
-    return rec, report
+def _bundle_adjust(rec, p: _Piecewise) -> None:
+    """A full bundle adjustment with the intrinsics fixed (``ba_iterations``, ``num_threads``)."""
+    import pycolmap
+
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_focal_length = False
+    opts.refine_principal_point = False
+    opts.refine_extra_params = False
+    opts.print_summary = False
+    opts.ceres.solver_options.max_num_iterations = int(p.conf["ba_iterations"])
+    opts.ceres.solver_options.num_threads = int(p.conf["num_threads"])
+    pycolmap.bundle_adjustment(rec, opts)
+    rec.update_point_3d_errors()
+    p.report["reprojection_px_after_ba"] = float(rec.compute_mean_reprojection_error())
 
 
 def _split_track(rec, pid: int, transforms: list[np.ndarray], x: np.ndarray,
@@ -834,13 +954,6 @@ def _split_track(rec, pid: int, transforms: list[np.ndarray], x: np.ndarray,
         if not keep:
             rec.delete_observation(i, j)
     return int((~ok).sum())
-
-
-def _run_index(st: dict, iid: int) -> int:
-    for k, run in enumerate(st["runs"]):
-        if iid in run:
-            return k
-    raise KeyError(iid)
 
 
 def _blend_point(T_seg: list[np.ndarray], segs: list[tuple[int, float]], x: np.ndarray) -> np.ndarray:
