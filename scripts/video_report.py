@@ -3,13 +3,13 @@
 import cv2  # noqa: F401 -- before pycolmap/open3d (see environment-notes.md)
 
 from calyxcheck.io import run_logged
-from calyxcheck.report import report_main
+from calyxcheck.report import video_report_main
 
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 run_logged(
     sm.log[0],
     f"video_report {sm.wildcards.video}",
-    report_main,
+    video_report_main,
     sm.input.poses,
     sm.input.visitation,
     sm.input.visibility,

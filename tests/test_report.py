@@ -28,7 +28,7 @@ from calyxcheck.report import (
     calyx_states,
     cohort_html,
     find_chromium,
-    report_main,
+    video_report_main,
     screenshot_html,
     video_report,
 )
@@ -280,9 +280,9 @@ def test_timeline_underlines_the_frames_with_the_scope_inside(world):
     assert px(5, (y0 + y1) // 2) == tuple(int(c) for c in STATE_RGB["visited"][::-1])
 
 
-def test_report_main_writes_the_png(world, tmp_path):
+def test_video_report_main_writes_the_png(world, tmp_path):
     f = world["files"]
-    out = report_main(f["poses"], f["visitation"], f["visibility"], f["ply"], f["labels"],
+    out = video_report_main(f["poses"], f["visitation"], f["visibility"], f["ply"], f["labels"],
                       f["calyces"], tmp_path / "reports" / "vid-1.png", video_id="vid-1",
                       operator="t-1")
     img = cv2.imread(str(out))

@@ -15,7 +15,7 @@ from .video import (
     STATE_RGB,
     VIEWS,
     calyx_states,
-    report_main,
+    video_report_main,
     video_report,
     view_camera,
 )
@@ -31,7 +31,7 @@ __all__ = [
     "calyx_states",
     "cohort_html",
     "find_chromium",
-    "report_main",
+    "video_report_main",
     "screenshot_html",
     "video_report",
     "view_camera",

@@ -1,6 +1,6 @@
 """The per-video picture: which calyces a video explored, seen on the CT mesh, and when.
 
-What the per-video picture (:func:`video_report`, written by :func:`report_main` as
+What the per-video picture (:func:`video_report`, written by :func:`video_report_main` as
 ``reports/{video}.png``) shows, top to bottom:
 
 * **Title band** -- the video id, the operator and "k of n calyces visited", and the rule the
@@ -445,10 +445,8 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
                          f"{sorted(ids)}: they come from different phantoms")
     require_columns(visibility, ["frame", "calyx_id", "n_seen"], "visibility table")
     conf = _conf(visitation)
-    share_thd = float(conf["min_view_share"])
     names = dict(zip(ids, index.calyx_names))
     n_vert = dict(zip(ids, (int(n) for n in index.calyx_n_vertices)))
-    vis_rows = {int(r["calyx_id"]): r for r in visitation.to_pylist()}
 
     # ---------------------------------------------------------------- the trajectory
     frame_loc, _, R_loc, t_vec, interp = localized_poses(poses)
@@ -457,7 +455,62 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
     pos = np.searchsorted(all_frames, frame_loc)
     segment_id = np.concatenate([[0], np.cumsum(np.diff(pos) > 1)]) if len(pos) else pos
 
-    # ---------------------------------------------------------------- the views
+    panels, geo = _view_panels(index, states, names, n_vert, views, view_px, supersample,
+                               centres, segment_id, interp)
+
+    # ---------------------------------------------------------------- the canvas
+    n_views = len(panels)
+    width = 2 * MARGIN_PX + n_views * view_px + (n_views - 1) * GAP_PX
+    _, th_title, _ = _text_size("Ag", _TITLE_SCALE, 2, _FONT_TITLE)
+    _, th_sub, _ = _text_size("Ag", _SUBTITLE_SCALE, 1)
+    y_title = MARGIN_PX + th_title
+    y_sub = y_title + 12 + th_sub
+    views_top = (y_sub if subtitle else y_title) + 16
+    caption_h = 22
+    legend_top = views_top + view_px + caption_h + 8
+    legend, legend_h = _legend_items(states, width)
+    tl_top = legend_top + legend_h + 14 + _TL_HEAD
+    n_rows = len(ids) + 1
+    axis_h = 34
+    height = tl_top + n_rows * (_ROW_H + _ROW_GAP) + axis_h + MARGIN_PX
+    canvas = np.full((height, width, 3), _bgr(BG_RGB), np.uint8)
+
+    _put(canvas, _ascii(title), (MARGIN_PX, y_title), _TITLE_SCALE, INK_RGB, 2, _FONT_TITLE)
+    if subtitle:
+        _put(canvas, _ascii(subtitle), (MARGIN_PX, y_sub), _SUBTITLE_SCALE, (70, 70, 70), 1)
+    for k, ((img, caption), g) in enumerate(zip(panels, geo)):
+        x0 = MARGIN_PX + k * (view_px + GAP_PX)
+        canvas[views_top:views_top + view_px, x0:x0 + view_px] = img
+        cv2.rectangle(canvas, (x0 - 1, views_top - 1), (x0 + view_px, views_top + view_px),
+                      _bgr((215, 215, 215)), 1)
+        tw, _, _ = _text_size(caption, _SMALL)
+        _put(canvas, _ascii(caption), (x0 + (view_px - tw) / 2, views_top + view_px + 17),
+             _SMALL, (80, 80, 80))
+        g["origin"] = (x0, views_top)
+    _draw_legend(canvas, legend, legend_top)
+    timeline = _draw_timeline(canvas, tl_top, poses, visibility, visitation, ids, names, n_vert,
+                              states, conf)
+
+    if layout is not None:
+        layout.clear()
+        layout.update({"size": (width, height), "views": geo, "timeline": timeline})
+    return canvas
+
+
+#: text scales of the picture (OpenCV font scale): title, subtitle, everything else
+_TITLE_SCALE, _SUBTITLE_SCALE, _SMALL = 0.85, 0.52, 0.45
+#: timeline geometry, px: row height, gap between rows, heading above the rows
+_ROW_H, _ROW_GAP, _TL_HEAD = 16, 4, 20
+
+
+def _view_panels(index: MeshIndex, states: dict[int, str], names: dict[int, str],
+                 n_vert: dict[int, int], views, view_px: int, supersample: int,
+                 centres: np.ndarray, segment_id: np.ndarray, interp: np.ndarray):
+    """The rendered views -> ([(BGR (view_px, view_px, 3) uint8, caption)], [view geometry]):
+    the mesh coloured by calyx state, the trajectory (``centres`` (n, 3) mm, cut where
+    ``segment_id`` changes, ``interp`` (n,) bool drawn lighter; dimmed behind tissue) and the
+    calyx names (muted where another surface is in front)."""
+    ids = [int(c) for c in index.calyx_ids]
     rgb = calyx_colors(index, {cid: STATE_RGB[states[cid]] for cid in ids}, OTHER_RGB)
     centroids = {cid: index.vertices[index.vertex_labels == cid].mean(axis=0)
                  for cid in ids if n_vert[cid] > 0}
@@ -484,57 +537,34 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
         panels.append((img, caption))
         geo.append({"name": view if isinstance(view, str) else caption, "camera": camera,
                     "R": R, "t": t, "eye": eye})
+    return panels, geo
 
-    # ---------------------------------------------------------------- the canvas
-    n_views = len(panels)
-    width = 2 * MARGIN_PX + n_views * view_px + (n_views - 1) * GAP_PX
-    title_scale, sub_scale, small = 0.85, 0.52, 0.45
-    _, th_title, _ = _text_size("Ag", title_scale, 2, _FONT_TITLE)
-    _, th_sub, _ = _text_size("Ag", sub_scale, 1)
-    y_title = MARGIN_PX + th_title
-    y_sub = y_title + 12 + th_sub
-    views_top = (y_sub if subtitle else y_title) + 16
-    caption_h = 22
-    legend_top = views_top + view_px + caption_h + 8
+
+def _legend_items(states: dict[int, str], width: int) -> tuple[list[tuple], int]:
+    """The legend's items laid out in lines across ``width`` px -> ([(kind, x, y, arg,
+    label)], its height px); y is relative to the legend's top."""
     counts = {st: sum(1 for v in states.values() if v == st) for st in STATE_RGB}
-    legend_items = [("box", STATE_RGB[st], f"{st} ({counts[st]})", 30) for st in STATE_RGB]
-    legend_items += [("box", OTHER_RGB, "pelvis / other", 30),
+    items = [("box", STATE_RGB[st], f"{st} ({counts[st]})", 30) for st in STATE_RGB]
+    items += [("box", OTHER_RGB, "pelvis / other", 30),
               ("line", (TRAJ_RGB, 1.0), "trajectory", 36),
               ("line", (TRAJ_INTERP_RGB, 1.0), "interpolated", 36),
               ("line", (TRAJ_RGB, 0.3), "behind tissue", 36),
               ("start", None, "start", 18), ("end", None, "end", 16)]
     legend, x, yc, line_h = [], MARGIN_PX, 13, 26
-    for kind, arg, label, lead in legend_items:
-        w_item = lead + _text_size(label, small)[0]
+    for kind, arg, label, lead in items:
+        w_item = lead + _text_size(label, _SMALL)[0]
         if x > MARGIN_PX and x + w_item > width - MARGIN_PX:
             x, yc = MARGIN_PX, yc + line_h
         legend.append((kind, x, yc, arg, label))
         x += w_item + 22
-    legend_h = yc + 13
-    row_h, row_gap = 16, 4
-    tl_head = 20
-    tl_top = legend_top + legend_h + 14 + tl_head
-    n_rows = len(ids) + 1
-    axis_h = 34
-    height = tl_top + n_rows * (row_h + row_gap) + axis_h + MARGIN_PX
-    canvas = np.full((height, width, 3), _bgr(BG_RGB), np.uint8)
+    return legend, yc + 13
 
-    _put(canvas, _ascii(title), (MARGIN_PX, y_title), title_scale, INK_RGB, 2, _FONT_TITLE)
-    if subtitle:
-        _put(canvas, _ascii(subtitle), (MARGIN_PX, y_sub), sub_scale, (70, 70, 70), 1)
-    for k, ((img, caption), g) in enumerate(zip(panels, geo)):
-        x0 = MARGIN_PX + k * (view_px + GAP_PX)
-        canvas[views_top:views_top + view_px, x0:x0 + view_px] = img
-        cv2.rectangle(canvas, (x0 - 1, views_top - 1), (x0 + view_px, views_top + view_px),
-                      _bgr((215, 215, 215)), 1)
-        tw, _, _ = _text_size(caption, small)
-        _put(canvas, _ascii(caption), (x0 + (view_px - tw) / 2, views_top + view_px + 17),
-             small, (80, 80, 80))
-        g["origin"] = (x0, views_top)
 
-    # ---------------------------------------------------------------- the legend
+def _draw_legend(canvas: np.ndarray, legend: list[tuple], top: int) -> None:
+    """Draw :func:`_legend_items` at ``top`` px."""
+    small = _SMALL
     for kind, x, yc, arg, label in legend:
-        yc += legend_top
+        yc += top
         if kind == "box":
             cv2.rectangle(canvas, (x, yc - 8), (x + 24, yc + 8), _bgr(arg), -1)
             _put(canvas, label, (x + 30, yc + 5), small)
@@ -549,7 +579,18 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
             cv2.rectangle(canvas, (x + 2, yc - 4), (x + 10, yc + 4), _bgr(TRAJ_RGB), -1)
             _put(canvas, label, (x + 16, yc + 5), small)
 
-    # ---------------------------------------------------------------- the timeline
+
+def _draw_timeline(canvas: np.ndarray, tl_top: int, poses: pa.Table, visibility: pa.Table,
+                   visitation: pa.Table, ids: list[int], names: dict[int, str],
+                   n_vert: dict[int, int], states: dict[int, str], conf: dict) -> dict:
+    """The timeline under the views, its rows from ``tl_top`` px: one row per calyx (in view,
+    partly seen, scope inside; its score and time), the localized frames, the time axis.
+    Returns its geometry (``layout["timeline"]`` of :func:`video_report`)."""
+    small = _SMALL
+    row_h, row_gap = _ROW_H, _ROW_GAP
+    width = canvas.shape[1]
+    share_thd = float(conf["min_view_share"])
+    vis_rows = {int(r["calyx_id"]): r for r in visitation.to_pylist()}
     t_all = np.sort(poses["t_s"].to_numpy(zero_copy_only=False).astype(np.float64))
     dt = frame_interval_s(poses) or 1.0 / 30.0
     t0 = 0.0 if len(t_all) == 0 else min(0.0, float(t_all[0]))
@@ -639,19 +680,10 @@ def video_report(index: MeshIndex, poses: pa.Table, visitation: pa.Table, visibi
         _put(canvas, lab, (x - tw / 2, ya + 19), 0.4, (80, 80, 80))
         tick += step
     _put(canvas, "t (s)", (tx1 + 8, ya + 19), 0.4, (80, 80, 80))
-
-    if layout is not None:
-        layout.clear()
-        layout.update({
-            "size": (width, height),
-            "views": geo,
-            "timeline": {"x0": tx0, "x1": tx1, "t0": t0, "t1": t1, "rows": rows_geo,
-                         "localized_row": (y0, y1)},
-        })
-    return canvas
+    return {"x0": tx0, "x1": tx1, "t0": t0, "t1": t1, "rows": rows_geo, "localized_row": (y0, y1)}
 
 
-def report_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike,
+def video_report_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike,
                 visibility_parquet: str | os.PathLike, ply_path: str | os.PathLike,
                 labels_parquet: str | os.PathLike, calyces_parquet: str | os.PathLike,
                 out_png: str | os.PathLike, *, video_id: str, operator: str = "",
