@@ -50,15 +50,14 @@ import pyarrow.parquet as pq
 from .camera import Camera, working_camera
 from .features import (
     Features,
-    NNRatioMatcher,
     colmap_descriptor_type,
     encode_descriptors,
     make_extractor,
     make_matcher,
-    match,
     normalized_keypoints,
     verify_pair,
 )
+from .features.matchers.nn_ratio import match
 from .io import atomic_write_json, atomic_write_parquet, merge_conf, read_em_track
 from .retrieval import Vocabulary, top_k
 from .threads import ordered_map, own_threads_only
@@ -721,8 +720,8 @@ def match_pairs(features: list[Features], pairs: list[tuple[int, int]], matcher,
     2 threads: ~1.9x the pairs per second of one). LightGlue on a GPU runs in the calling
     thread.
     """
-    learned_cpu = str(getattr(matcher, "device", "")) == "cpu"
-    if not (isinstance(matcher, NNRatioMatcher) or learned_cpu):
+    learned_cpu = bool(getattr(matcher, "torch_cpu", False))
+    if not getattr(matcher, "parallel", False):
         workers = 1
     # undistorted normalized keypoints once per image, not twice per pair (~1.5 ms per call);
     # all of them before the threads start, which then only read them

@@ -15,6 +15,7 @@ from scenes import CAM, eroded_field_mask, render, write_video_frames
 
 from calyxcheck import learned
 from calyxcheck.camera import camera_center
+from calyxcheck.features.extractors.aliked import KEYPOINT_SIZE_PX
 from calyxcheck.features import (
     decode_descriptors,
     encode_descriptors,
@@ -81,12 +82,12 @@ def test_the_switch_changes_the_backend_that_runs(world):  # noqa: F811
     mask = eroded_field_mask()
     sift = make_extractor(make_conf({"type": "sift"}))
     aliked = make_extractor(make_conf({"type": "aliked"}))
-    assert type(make_matcher(aliked.conf)).__name__ == "NNRatioMatcher"
-    assert make_matcher(make_conf({"type": "aliked", "matcher": "lightglue"})).__name__ == "lightglue"
+    assert make_matcher(aliked.conf).name == "nn-ratio"
+    assert make_matcher(make_conf({"type": "aliked", "matcher": "lightglue"})).name == "lightglue"
     fs, fa = sift(grey, mask), aliked(grey, mask)
     assert fa.image_size == fs.image_size == (256, 256)
     assert fs.descriptors.min() >= 0 and fa.descriptors.min() < 0  # RootSIFT vs signed ALIKED
-    assert np.all(fa.scales == learned.KEYPOINT_SIZE_PX) and fs.scales.std() > 0
+    assert np.all(fa.scales == KEYPOINT_SIZE_PX) and fs.scales.std() > 0
 
 
 def test_missing_weights_stop_the_workflow_with_the_install_command(tmp_path, monkeypatch):
@@ -124,7 +125,7 @@ def test_lightglue_in_the_jobs_threads_matches_as_in_one(world):  # noqa: F811
         threads.add(threading.current_thread().name)
         return matcher(f1, f2)
 
-    spy.device = matcher.device
+    spy.parallel, spy.torch_cpu = matcher.parallel, matcher.torch_cpu
     two = list(match_pairs(feats, pairs, spy, CAM, verify, workers=2, chunk=2))
     assert len(threads) == 2 and all(t.startswith("match") for t in threads), threads
     assert torch.get_num_threads() == before

@@ -1,5 +1,6 @@
-"""ALIKED + LightGlue (calyxcheck.learned): relative pose on rendered frames of a synthetic
-phantom with known poses, the offline weight lookup and its errors, the mask, batching."""
+"""ALIKED + LightGlue (the aliked and lightglue backends of calyxcheck.features, and
+calyxcheck.learned): relative pose on rendered frames of a synthetic phantom with known poses,
+the offline weight lookup and its errors, the mask, batching."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from scenes import CAM, angle_deg, render, transit_pairs
 
 from calyxcheck import learned
 from calyxcheck.features import Features, verify_pair
+from calyxcheck.features.extractors.aliked import AlikedExtractor
+from calyxcheck.features.matchers.lightglue import LightGlueMatcher
 
 SIZE = (CAM.width, CAM.height)
 
@@ -27,13 +30,13 @@ def _weights_or_skip() -> None:
 @pytest.fixture(scope="module")
 def extractor():
     _weights_or_skip()
-    return learned.AlikedExtractor({"device": "cpu"})
+    return AlikedExtractor({"device": "cpu"})
 
 
 @pytest.fixture(scope="module")
 def matcher():
     _weights_or_skip()
-    return learned.LightGlueMatcher({"device": "cpu"})
+    return LightGlueMatcher({"device": "cpu"})
 
 
 def _grey(scene, tr, i) -> np.ndarray:
@@ -88,7 +91,7 @@ def test_features_follow_the_interface_and_the_mask(world, mask, extractor):
     d = np.linalg.norm(f.keypoints[:, None] - full.keypoints[None], axis=2)
     assert d.min(axis=1).max() < 1e-4
     # the budget keeps the strongest inside the mask
-    few = learned.AlikedExtractor({"device": "cpu", "max_keypoints": 100})(grey, m)
+    few = AlikedExtractor({"device": "cpu", "max_keypoints": 100})(grey, m)
     assert len(few) == 100
     np.testing.assert_array_equal(few.keypoints, f.keypoints[:100])
 
@@ -96,7 +99,7 @@ def test_features_follow_the_interface_and_the_mask(world, mask, extractor):
 def test_batch_equals_single_images(world, mask, extractor):
     _, scene, tr = world
     greys = [_grey(scene, tr, i) for i in (400, 404, 408)]
-    batched = learned.AlikedExtractor({"device": "cpu", "batch_size": 2}).extract_batch(greys, mask)
+    batched = AlikedExtractor({"device": "cpu", "batch_size": 2}).extract_batch(greys, mask)
     for g, b in zip(greys, batched):
         s = extractor(g, mask)
         assert len(s) == len(b)
@@ -125,7 +128,7 @@ def test_missing_weights_name_the_package(tmp_path, monkeypatch):
     # the models are built from the weights: without them construction fails the same way
     monkeypatch.setattr(learned, "_MODELS", {})
     with pytest.raises(learned.LearnedFeaturesUnavailable, match="aliked_lightglue.pth"):
-        learned.LightGlueMatcher({"device": "cpu"})
+        LightGlueMatcher({"device": "cpu"})
 
 
 def test_corrupt_weights_fail_the_checksum(tmp_path, monkeypatch):
@@ -154,6 +157,6 @@ def test_devices_and_settings():
         with pytest.raises(learned.LearnedFeaturesUnavailable, match="CUDA"):
             learned.select_device("cuda")
     with pytest.raises(ValueError, match="unknown ALIKED feature settings"):
-        learned.AlikedExtractor({"max_keypoint": 10})
+        AlikedExtractor({"max_keypoint": 10})
     with pytest.raises(ValueError, match="unknown weights"):
         learned.weights_path("superpoint")

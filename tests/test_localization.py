@@ -20,7 +20,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calyxcheck.camera import Camera, camera_center, pose_to_qt, qt_to_pose
-from calyxcheck.features import descriptors_to_uint8, make_extractor, match
+from calyxcheck.features import make_extractor
+from calyxcheck.features.extractors.sift import descriptors_to_uint8
+from calyxcheck.features.matchers.nn_ratio import match
 from calyxcheck.io import atomic_write_json, atomic_write_parquet
 from calyxcheck.localization import (
     POSES_SCHEMA,

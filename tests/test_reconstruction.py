@@ -15,7 +15,8 @@ import pytest
 from scenes import CAM, angle_deg, render, transit_pairs, write_video_frames
 
 from calyxcheck.camera import Camera, camera_center
-from calyxcheck.features import make_extractor, make_matcher, match, verify_pair
+from calyxcheck.features import make_extractor, make_matcher, verify_pair
+from calyxcheck.features.matchers.nn_ratio import match
 from calyxcheck.reconstruction import (
     FrameSet,
     ReconstructionError,

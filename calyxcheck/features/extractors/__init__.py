@@ -1,0 +1,1 @@
+"""Extractor backends: one :class:`~calyxcheck.features.base.Extractor` subclass per file."""

@@ -1,0 +1,1 @@
+"""Matcher backends: one :class:`~calyxcheck.features.base.Matcher` subclass per file."""
