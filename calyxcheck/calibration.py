@@ -390,7 +390,7 @@ def write_intrinsics(path: str | Path, camera: Camera, report: dict) -> None:
     logger.info("wrote intrinsics to %s", path)
 
 
-def main(image_dir: str | Path, out_path: str | Path, conf: dict) -> Camera:
+def calibrate_main(image_dir: str | Path, out_path: str | Path, conf: dict) -> Camera:
     """Calibrate one scope from ``conf`` (keys ``board``, ``min_views``, ``max_rms_px``) and
     write ``out_path``; what the workflow's ``calibrate`` rule runs."""
     camera, report = calibrate_charuco(Path(image_dir), conf["board"],

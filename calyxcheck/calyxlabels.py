@@ -36,7 +36,7 @@ import numpy as np
 from .ctio import LabelVolume, SegmentationError
 from .io import merge_conf
 
-__all__ = ["default_conf", "CenterlineTree", "CalyxLabelling", "label_calyces", "from_labels",
+__all__ = ["DEFAULT_CONF", "CenterlineTree", "CalyxLabelling", "label_calyces", "from_labels",
            "compare_labels",
            "write_seg_nrrd", "write_calyx_tsv", "qa_picture", "AUTO"]
 
@@ -45,7 +45,7 @@ log = logging.getLogger(__name__)
 AUTO = "auto"      # the calyx-table value (sheet column / --calyces) that asks for these labels
 PELVIS = 1         # the label of the pelvis, ureter and major infundibula
 
-default_conf = {
+DEFAULT_CONF = {
     # how the centreline is traced: 'teasar' (kimimaro's TEASAR, GPL-3.0: shortest paths from
     # the root to the farthest lumen voxel left, again and again) or 'thinning' (scikit-image's
     # 3-D thinning, BSD). On the real, dilated phantom segmentation of ../shared/data/pcnl,
@@ -457,7 +457,7 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
     vol : LabelVolume
         Every voxel > 0 is lumen (labels are merged); the grid may be anisotropic.
     conf : dict, optional
-        Overrides of :data:`default_conf`.
+        Overrides of :data:`DEFAULT_CONF`.
 
     Returns
     -------
@@ -469,7 +469,7 @@ def label_calyces(vol: LabelVolume, conf: dict | None = None) -> CalyxLabelling:
         No foreground; a centreline tree with fewer than two terminal branches beyond the
         pelvis (the file named, with what was found).
     """
-    conf = merge_conf(default_conf, conf, "calyx-label")
+    conf = merge_conf(DEFAULT_CONF, conf, "calyx-label")
     t0 = time.perf_counter()
     name = vol.name
     mask = vol.labels > 0

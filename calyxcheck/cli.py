@@ -25,10 +25,10 @@ def _synth(args: argparse.Namespace) -> int:
 def _frames(args: argparse.Namespace) -> int:
     import pyarrow.parquet as pq
 
-    from .frames import main
+    from .frames import frames_main
 
     out = Path(args.out)
-    table = main(args.video, out / "images", out / "frames.parquet", out / "mask.png",
+    table = frames_main(args.video, out / "images", out / "frames.parquet", out / "mask.png",
                  {"stride": args.stride, "image_format": args.format,
                   **({} if args.max_size is None else {"max_size": args.max_size})},
                  given_mask=args.mask)
@@ -80,7 +80,7 @@ def _mesh_file(path: str) -> str:
 def _reconstruct(args: argparse.Namespace) -> int:
     import json
 
-    from .reconstruction import main
+    from .reconstruction import reconstruct_main
 
     dirs = [Path(d).resolve() for d in args.frames]
     roots = sorted({str(d.parent) for d in dirs})
@@ -94,7 +94,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
     names = [d.name for d in dirs]
     if len(set(names)) != len(names):
         raise ValueError(f"a frame folder is given twice: {' '.join(args.frames)}")
-    s = main(names, [str(d / "frames.parquet") for d in dirs], [str(d / "mask.png") for d in dirs],
+    s = reconstruct_main(names, [str(d / "frames.parquet") for d in dirs], [str(d / "mask.png") for d in dirs],
              [str(d / "images") for d in dirs], args.intrinsics, roots[0], args.out,
              json.loads(args.conf) if args.conf else {}, threads=args.threads,
              em_tracks=_pairs(args.em, "--em"))

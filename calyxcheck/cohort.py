@@ -68,7 +68,7 @@ __all__ = [
     "add_arguments",
     "build_cohort_db",
     "format_rows",
-    "main",
+    "cohort_main",
     "overview",
     "query",
     "run",
@@ -443,7 +443,7 @@ def overview(db_path: str | os.PathLike) -> str:
     return "\n".join(out)
 
 
-def main(db_path, *, samples, visitation, poses, calyces, annotations=None, conf=None) -> dict:
+def cohort_main(db_path, *, samples, visitation, poses, calyces, annotations=None, conf=None) -> dict:
     """Workflow entry (rule ``cohort``): build the database and log what it holds."""
     counts = build_cohort_db(db_path, samples=samples, visitation=visitation, poses=poses,
                              calyces=calyces, annotations=annotations, conf=conf)
@@ -523,7 +523,7 @@ _PAGE_TABLES = [
 ]
 
 
-def report_main(db_path: str | os.PathLike, out_html: str | os.PathLike, *,
+def cohort_report_main(db_path: str | os.PathLike, out_html: str | os.PathLike, *,
                 pictures: dict[str, str | os.PathLike], summary_json=None,
                 title: str = "calyxcheck cohort report") -> Path:
     """Workflow entry (rule ``cohort_report``): the self-contained cohort HTML page.

@@ -171,7 +171,7 @@ def evaluate_classification(visitation, annotations_tsv: str | os.PathLike, vide
     return {"n_calyces": len(out), "n_correct": n_ok, "accuracy": n_ok / len(out), "calyces": out}
 
 
-def main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike, video_id: str,
+def evaluate_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike, video_id: str,
          out_json: str | os.PathLike, gt_poses: str | None = None, em_track: str | None = None,
          annotations: str | None = None, seed: int = 0) -> dict:
     """Workflow entry: write ``evaluation/{video}.json`` (see the module docstring)."""

@@ -36,21 +36,21 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from calyxcheck.io import atomic_write_image, atomic_write_parquet
+from calyxcheck.io import atomic_write_image, atomic_write_parquet, merge_conf
 
 __all__ = [
     "VideoError",
     "FieldStop",
-    "default_conf",
+    "DEFAULT_CONF",
     "detect_field_stop",
     "extract_frames",
     "frames_metadata",
-    "main",
+    "frames_main",
 ]
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
+DEFAULT_CONF = {
     "stride": 2,           # keep source frames 0, stride, 2*stride, ...
     "image_format": "jpg",  # jpg | png
     "jpeg_quality": 95,    # 0-100, jpg only
@@ -943,7 +943,7 @@ def frames_metadata(table_or_path) -> dict:
     dict
         ``fps``, ``stride``, ``n_source_frames``, ``width``, ``height``, ``mask_cx``,
         ``mask_cy``, ``mask_r``, ``mask_erode_px``, ``image_format``, ``video``, and, for tables
-        written by :func:`main`, ``image_dir`` and ``mask_file`` (relative to the table's folder).
+        written by :func:`frames_main`, ``image_dir`` and ``mask_file`` (relative to the table's folder).
     """
     if isinstance(table_or_path, pa.Table):
         schema = table_or_path.schema
@@ -955,7 +955,7 @@ def frames_metadata(table_or_path) -> dict:
             if not k.startswith(b"ARROW:") and not k.startswith(b"pandas")}
 
 
-def main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
+def frames_main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
          table_path: str | os.PathLike, mask_path: str | os.PathLike, conf: dict | None = None,
          threads: int = 1, given_mask: str | os.PathLike | None = None) -> Path:
     """Run the stage: frames into ``image_dir``, the mask to ``mask_path``, the table to ``table_path``.
@@ -963,7 +963,7 @@ def main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
     Parameters
     ----------
     conf : dict, optional
-        Overrides of :data:`default_conf` (the workflow passes config ``frames``).
+        Overrides of :data:`DEFAULT_CONF` (the workflow passes config ``frames``).
     given_mask : path-like, optional
         The field-of-view mask to use instead of detecting it (see :func:`read_mask`).
 
@@ -973,10 +973,7 @@ def main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
         ``table_path``, written atomically, with ``image_dir`` and ``mask_file`` (paths
         relative to the table's folder) added to its metadata.
     """
-    conf = {**default_conf, **(conf or {})}
-    unknown = set(conf) - set(default_conf)
-    if unknown:
-        raise ValueError(f"unknown frames option(s): {', '.join(sorted(unknown))}")
+    conf = merge_conf(DEFAULT_CONF, conf, "frames")
     table_path = Path(table_path)
     table = extract_frames(video_path, image_dir, mask_path=mask_path, given_mask=given_mask,
                            threads=threads, **conf)
@@ -994,11 +991,11 @@ def _parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("video", type=Path, help="input video (mp4)")
     p.add_argument("--out", type=Path, required=True,
                    help="output folder: OUT/images/, OUT/mask.png, OUT/frames.parquet")
-    p.add_argument("--stride", type=int, default=default_conf["stride"])
-    p.add_argument("--image-format", choices=("jpg", "png"), default=default_conf["image_format"])
-    p.add_argument("--jpeg-quality", type=int, default=default_conf["jpeg_quality"])
-    p.add_argument("--mask-erode-px", type=int, default=default_conf["mask_erode_px"])
-    p.add_argument("--max-size", type=int, default=default_conf["max_size"],
+    p.add_argument("--stride", type=int, default=DEFAULT_CONF["stride"])
+    p.add_argument("--image-format", choices=("jpg", "png"), default=DEFAULT_CONF["image_format"])
+    p.add_argument("--jpeg-quality", type=int, default=DEFAULT_CONF["jpeg_quality"])
+    p.add_argument("--mask-erode-px", type=int, default=DEFAULT_CONF["mask_erode_px"])
+    p.add_argument("--max-size", type=int, default=DEFAULT_CONF["max_size"],
                    help="working resolution, longest side in px (0: the video's own size)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--mask", type=Path, default=None,
@@ -1015,7 +1012,7 @@ def cli(argv=None) -> int:
             "jpeg_quality": args.jpeg_quality, "mask_erode_px": args.mask_erode_px,
             "max_size": args.max_size}
     try:
-        main(args.video, args.out / "images", args.out / "frames.parquet", args.out / "mask.png",
+        frames_main(args.video, args.out / "images", args.out / "frames.parquet", args.out / "mask.png",
              conf, threads=args.threads, given_mask=args.mask)
     except VideoError as e:
         logger.error("%s", e)

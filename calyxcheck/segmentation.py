@@ -68,12 +68,12 @@ __all__ = [
     "SegmentationError",
     "LabelVolume",
     "CTMesh",
-    "default_conf",
+    "DEFAULT_CONF",
     "read_label_volume",
     "read_calyx_table",
     "build_ct_mesh",
     "write_ct_mesh",
-    "main",
+    "mesh_main",
     "add_arguments",
     "run",
     "cli",
@@ -81,13 +81,13 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
+DEFAULT_CONF = {
     "face_budget": 60000,      # decimate (quadric error) to at most this many triangles
     "smooth_sigma_vox": 0.7,   # Gaussian sigma of the lumen mask before marching cubes, voxels
     "pelvis_label": 1,         # CT label of the renal pelvis + ureter (not a calyx); 0 = none
     "surface_voxel_mm": 0.5,   # a surface mesh (STL/PLY/OBJ) is voxelized at this pitch, mm
     "surface_max_hole_mm": 10.0,  # and its holes up to this size across are filled
-    "calyx_labels": {},        # overrides of calyxcheck.calyxlabels.default_conf
+    "calyx_labels": {},        # overrides of calyxcheck.calyxlabels.DEFAULT_CONF
 }
 # A vertex is labelled from the voxel this far (in units of the mean voxel size) inside it.
 _INWARD_VOX = 0.5
@@ -458,7 +458,7 @@ def wants_auto_labels(vol: LabelVolume, calyx_table_path) -> bool:
     return len(present[present > 0]) == 1
 
 
-def main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
+def mesh_main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
          out_ply: str | os.PathLike, out_labels: str | os.PathLike,
          out_calyces: str | os.PathLike, conf: dict | None = None, *,
          space: str | None = None, out_segmentation: str | os.PathLike | None = None,
@@ -479,7 +479,7 @@ def main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
     out_ply, out_labels, out_calyces : path-like
         ``ct_mesh.ply``, ``vertex_labels.parquet``, ``calyces.parquet``.
     conf : dict, optional
-        Overrides of :data:`default_conf` (the workflow passes config ``mesh``).
+        Overrides of :data:`DEFAULT_CONF` (the workflow passes config ``mesh``).
     space : ``"LPS"`` | ``"RAS"`` | None
         The frame of a surface mesh's coordinates (None: LPS, 3D Slicer's default). A label
         volume's frame is its header's; a ``space`` given for one is ignored with a warning.
@@ -495,7 +495,7 @@ def main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
     """
     from . import calyxlabels
 
-    conf = merge_conf(default_conf, conf, "mesh")
+    conf = merge_conf(DEFAULT_CONF, conf, "mesh")
     surface = is_surface_mesh(ct_path)
     if surface:
         vol = read_surface_mesh(ct_path, space, float(conf["surface_voxel_mm"]),
@@ -552,9 +552,9 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="output folder: OUT/ct_mesh.ply, OUT/vertex_labels.parquet, "
                         "OUT/calyces.parquet, and for review OUT/calyx_labels.seg.nrrd, "
                         "OUT/calyx_table.tsv, OUT/calyx_labels_qa.png")
-    p.add_argument("--face-budget", type=int, default=default_conf["face_budget"])
-    p.add_argument("--smooth-sigma-vox", type=float, default=default_conf["smooth_sigma_vox"])
-    p.add_argument("--pelvis-label", type=int, default=default_conf["pelvis_label"])
+    p.add_argument("--face-budget", type=int, default=DEFAULT_CONF["face_budget"])
+    p.add_argument("--smooth-sigma-vox", type=float, default=DEFAULT_CONF["smooth_sigma_vox"])
+    p.add_argument("--pelvis-label", type=int, default=DEFAULT_CONF["pelvis_label"])
     return p
 
 
@@ -563,7 +563,7 @@ def run(args: argparse.Namespace) -> int:
     conf = {"face_budget": args.face_budget, "smooth_sigma_vox": args.smooth_sigma_vox,
             "pelvis_label": args.pelvis_label}
     out = Path(args.out)
-    mesh = main(args.ct, args.calyces, out / "ct_mesh.ply", out / "vertex_labels.parquet",
+    mesh = mesh_main(args.ct, args.calyces, out / "ct_mesh.ply", out / "vertex_labels.parquet",
                 out / "calyces.parquet", conf, space=args.space,
                 out_segmentation=out / "calyx_labels.seg.nrrd",
                 out_calyx_tsv=out / "calyx_table.tsv", out_qa=out / "calyx_labels_qa.png")

@@ -32,7 +32,7 @@ import numpy as np
 
 from .io import atomic_path, atomic_write_json
 
-__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "main", "markdown", "summarize", "wilson_ci95"]
+__all__ = ["PAPER_TABLE1", "PAPER_TABLE2", "summary_main", "markdown", "summarize", "wilson_ci95"]
 
 logger = logging.getLogger(__name__)
 
@@ -162,7 +162,7 @@ def markdown(summary: dict, em_by_phantom: dict[str, dict] | None = None) -> str
     return "\n".join(lines) + "\n"
 
 
-def main(evaluation_jsons: dict[str, str | os.PathLike], out_json: str | os.PathLike,
+def summary_main(evaluation_jsons: dict[str, str | os.PathLike], out_json: str | os.PathLike,
          out_md: str | os.PathLike, *, phantom_of: dict[str, str],
          accuracy_jsons: dict[str, str | os.PathLike] | None = None,
          gt_poses: dict[str, tuple[str, str]] | None = None, vs_thd=None,

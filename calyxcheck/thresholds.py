@@ -29,7 +29,7 @@ from .io import atomic_write_json, merge_conf
 from .sheets import read_annotations
 from .visitation import classify
 
-__all__ = ["DEFAULT_CONF", "annotated_scores", "cross_validate", "main", "stratified_folds"]
+__all__ = ["DEFAULT_CONF", "annotated_scores", "cross_validate", "thresholds_main", "stratified_folds"]
 
 logger = logging.getLogger(__name__)
 
@@ -177,7 +177,7 @@ def annotated_scores(tables: dict, annotations: str | os.PathLike):
             np.asarray(truth, bool))
 
 
-def main(inputs: dict[str, dict], annotations: str | os.PathLike, out_json: str | os.PathLike,
+def thresholds_main(inputs: dict[str, dict], annotations: str | os.PathLike, out_json: str | os.PathLike,
          visitation_conf: dict | None = None, conf: dict | None = None) -> dict:
     """Workflow entry (rule ``thresholds``): score the annotated videos, cross-validate, write.
 

@@ -84,7 +84,7 @@ __all__ = [
     "grid_pixels",
     "load_camera_and_mask",
     "localized_poses",
-    "main",
+    "visibility_main",
     "read_poses",
     "run",
     "seen_vertices",
@@ -595,7 +595,7 @@ def load_camera_and_mask(intrinsics_json: str | os.PathLike,
     return camera, mask
 
 
-def main(poses_parquet: str | os.PathLike, ply_path: str | os.PathLike,
+def visibility_main(poses_parquet: str | os.PathLike, ply_path: str | os.PathLike,
          vertex_labels_path: str | os.PathLike, calyces_path: str | os.PathLike,
          intrinsics_json: str | os.PathLike, mask_png: str | os.PathLike | None,
          out_parquet: str | os.PathLike, conf: dict | None = None,
@@ -661,7 +661,7 @@ def run(args: argparse.Namespace) -> int:
             "mark": args.mark, "surround_rays": args.surround_rays,
             "min_surround_share": args.min_surround_share}
     d = Path(args.mesh_dir)
-    table = main(args.poses, d / "ct_mesh.ply", d / "vertex_labels.parquet",
+    table = visibility_main(args.poses, d / "ct_mesh.ply", d / "vertex_labels.parquet",
                  d / "calyces.parquet", args.intrinsics, args.mask, args.out, conf)
     print(f"{table.num_rows} (frame, calyx) rows -> {args.out}")
     return 0

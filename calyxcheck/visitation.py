@@ -68,7 +68,7 @@ __all__ = [
     "add_arguments",
     "classify",
     "frame_interval_s",
-    "main",
+    "visitation_main",
     "run",
     "visitation_table",
 ]
@@ -252,7 +252,7 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
-def main(visibility_parquet: str | os.PathLike, poses_parquet: str | os.PathLike,
+def visitation_main(visibility_parquet: str | os.PathLike, poses_parquet: str | os.PathLike,
          calyces_parquet: str | os.PathLike, video_id: str, out_parquet: str | os.PathLike,
          conf: dict | None = None, thresholds_json: str | os.PathLike | None = None) -> pa.Table:
     """Run the stage for one video: read the three tables, score, write ``out_parquet``.
@@ -325,7 +325,7 @@ def run(args: argparse.Namespace) -> int:
     conf = {"vs_thd": args.vs_thd, "min_view_share": args.min_view_share,
             "min_dwell_s": args.min_dwell_s, "min_inside_s": args.min_inside_s, "mode": args.mode,
             "use_interpolated": not args.no_interpolated}
-    table = main(args.visibility, args.poses, args.calyces, args.video_id, args.out, conf)
+    table = visitation_main(args.visibility, args.poses, args.calyces, args.video_id, args.out, conf)
     for row in table.to_pylist():
         print(f"{row['calyx_name']}: score {row['score']:.2f}, dwell {row['dwell_s']:.1f} s, "
               f"{'visited' if row['visited'] else 'missed'}")

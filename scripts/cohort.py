@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from calyxcheck.cohort import main
+from calyxcheck.cohort import cohort_main
 from calyxcheck.io import run_logged
 
 sm = snakemake  # noqa: F821 (injected by Snakemake)
@@ -10,7 +10,7 @@ videos, phantoms = sm.params.videos, sm.params.phantoms
 run_logged(
     sm.log[0],
     "cohort",
-    main,
+    cohort_main,
     sm.output.db,
     samples=sm.input.samples,
     visitation=dict(zip(videos, sm.input.visitation)),

@@ -1,13 +1,13 @@
 """Snakemake script of rule ``cohort_report``: cohort.duckdb + pictures -> reports/cohort.html."""
 
-from calyxcheck.cohort import report_main
+from calyxcheck.cohort import cohort_report_main
 from calyxcheck.io import run_logged
 
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 run_logged(
     sm.log[0],
     "cohort_report",
-    report_main,
+    cohort_report_main,
     sm.input.db,
     sm.output.html,
     pictures=dict(zip(sm.params.videos, sm.input.pictures)),

@@ -2,14 +2,14 @@
 
 import cv2
 
-from calyxcheck.frames import main
+from calyxcheck.frames import frames_main
 from calyxcheck.io import run_logged
 
 cv2.setNumThreads(snakemake.threads)  # noqa: F821 -- stay within the job's cores
 run_logged(
     snakemake.log[0],  # noqa: F821 (injected by Snakemake)
     f"frames {snakemake.wildcards.video}",  # noqa: F821
-    main,
+    frames_main,
     snakemake.input.video,  # noqa: F821
     image_dir=snakemake.output.images,  # noqa: F821
     table_path=snakemake.output.table,  # noqa: F821

@@ -5,13 +5,13 @@ from pathlib import Path
 import cv2  # before pycolmap (see environment-notes.md)
 
 from calyxcheck.io import run_logged
-from calyxcheck.localization import main
+from calyxcheck.localization import localize_main
 
 cv2.setNumThreads(snakemake.threads)  # noqa: F821 -- stay within the job's cores
 run_logged(
     snakemake.log[0],  # noqa: F821 (injected by Snakemake)
     f"localize {snakemake.wildcards.video}",  # noqa: F821
-    main,
+    localize_main,
     Path(snakemake.input.table).parent,  # noqa: F821
     Path(snakemake.input.model).parent,  # noqa: F821
     snakemake.input.intrinsics,  # noqa: F821

@@ -1,12 +1,12 @@
 """Snakemake script of rule ``mesh``: one phantom's CT label volume -> labelled mesh and tables."""
 
 from calyxcheck.io import run_logged
-from calyxcheck.segmentation import main
+from calyxcheck.segmentation import mesh_main
 
 run_logged(
     snakemake.log[0],  # noqa: F821 (injected by Snakemake)
     f"mesh {snakemake.wildcards.phantom}",  # noqa: F821
-    main,
+    mesh_main,
     snakemake.input.ct,  # noqa: F821
     # a table, 'auto', or none (names from a .seg.nrrd; automatic labels for one label)
     snakemake.input.calyx_table or snakemake.params.labels or None,  # noqa: F821

@@ -1,12 +1,12 @@
 """Snakemake script of rule ``reconstruct``: a phantom's reference frames -> COLMAP model."""
 
 from calyxcheck.io import run_logged
-from calyxcheck.reconstruction import main
+from calyxcheck.reconstruction import reconstruct_main
 
 run_logged(
     snakemake.log[0],  # noqa: F821 (injected by Snakemake)
     f"reconstruct {snakemake.wildcards.phantom}",  # noqa: F821
-    main,
+    reconstruct_main,
     videos=snakemake.params.videos,  # noqa: F821
     tables=snakemake.input.tables,  # noqa: F821
     masks=snakemake.input.masks,  # noqa: F821

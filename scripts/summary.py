@@ -3,13 +3,13 @@
 from pathlib import Path
 
 from calyxcheck.io import run_logged
-from calyxcheck.summary import main
+from calyxcheck.summary import summary_main
 
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 run_logged(
     sm.log[0],
     "summary",
-    main,
+    summary_main,
     dict(zip(sm.params.videos, sm.input.evaluation)),
     sm.output.json,
     sm.output.md,

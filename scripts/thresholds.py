@@ -1,13 +1,13 @@
 """Snakemake script of rule ``thresholds``: annotated videos -> calibrated VS_thd (thresholds.json)."""
 
 from calyxcheck.io import run_logged
-from calyxcheck.thresholds import main
+from calyxcheck.thresholds import thresholds_main
 
 sm = snakemake  # noqa: F821 (injected by Snakemake)
 run_logged(
     sm.log[0],
     "thresholds",
-    main,
+    thresholds_main,
     {v: {"visibility": sm.input[f"visibility_{v}"], "poses": sm.input[f"poses_{v}"],
          "calyces": sm.input[f"calyces_{v}"]} for v in sm.params.videos},
     sm.input.annotations,

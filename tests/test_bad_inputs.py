@@ -34,8 +34,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import trimesh
-from test_frames import write_disc_video
-from test_workflow import (
+from cohorts import (
+    write_disc_video,
     N_FRAMES,
     REPO,
     SCHEMAS,
@@ -49,7 +49,7 @@ from test_workflow import (
 
 from calyxcheck.camera import Camera
 from calyxcheck.frames import VideoError, extract_frames
-from calyxcheck.frames import main as frames_main
+from calyxcheck.frames import frames_main
 from calyxcheck.io import SheetError
 from calyxcheck.reconstruction import FrameSet, ReconstructionError, reconstruct
 from calyxcheck.registration import RegistrationError, register_to_mesh

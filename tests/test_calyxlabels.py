@@ -19,7 +19,7 @@ from calyxcheck.calyxlabels import compare_labels, label_calyces, write_seg_nrrd
 from calyxcheck.segmentation import (
     LabelVolume,
     SegmentationError,
-    main as mesh_main,
+    mesh_main,
     read_label_volume,
     read_surface_mesh,
 )

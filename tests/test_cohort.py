@@ -18,6 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from cohorts import rows_of
 
 from calyxcheck.cohort import build_cohort_db, format_rows, query
 from calyxcheck.summary import _pooled_mean_std, summarize, wilson_ci95
@@ -94,16 +95,6 @@ def cohort(tmp_path):
                    "q2\t2\t1\tvisit\nq2\t3\t0\tglance\nq2\t4\t0\tnone\n")
     return {"samples": samples, "visitation": vis, "poses": poses, "calyces": {"P1": calyces},
             "annotations": ann, "db": tmp_path / "out" / "cohort.duckdb"}
-
-
-def rows_of(db, sql):
-    con = duckdb.connect(str(db), read_only=True)
-    try:
-        cur = con.execute(sql)
-        cols = [d[0] for d in cur.description]
-        return [dict(zip(cols, r)) for r in cur.fetchall()]
-    finally:
-        con.close()
 
 
 def build(c, **kw):

@@ -14,46 +14,10 @@ import cv2  # before anything that might import pycolmap (see DESIGN.md)
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from cohorts import FPS, disc_coverage, write_disc_video
 
 from calyxcheck.frames import (FieldStop, VideoError, detect_field_stop, extract_frames,
-                               frames_metadata, main)
-
-FPS = 30.0
-
-
-def disc_coverage(width, height, cx, cy, r, ss=4):
-    """Fraction of each pixel inside the circle, by ``ss x ss`` supersampling; (h, w) float."""
-    off = (np.arange(ss) + 0.5) / ss - 0.5
-    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
-    cov = np.zeros((height, width))
-    for dy in off:
-        for dx in off:
-            cov += (x + dx - cx) ** 2 + (y + dy - cy) ** 2 <= r * r
-    return cov / ss**2
-
-
-def write_disc_video(path, n_frames=20, width=112, height=104, cx=55.3, cy=50.7, r=44.2,
-                     blurred=(), gain=1.0, seed=0):
-    """Write a textured disc on black; frames in ``blurred`` get a Gaussian blur (sigma 2.5 px).
-
-    The texture (grey 60-255 in 4 px blocks) moves 1 px down and 2 px right per frame, as a
-    scope would drift over a wall. ``gain=0`` writes an all-black video.
-    """
-    rng = np.random.default_rng(seed)
-    tex = rng.integers(60, 256, size=(height // 4 + n_frames, width // 4 + n_frames)).astype(np.uint8)
-    tex = cv2.resize(tex, None, fx=4, fy=4, interpolation=cv2.INTER_NEAREST).astype(np.float64)
-    cov = disc_coverage(width, height, cx, cy, r)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), FPS, (width, height))
-    assert writer.isOpened()
-    for i in range(n_frames):
-        img = tex[i:i + height, 2 * i:2 * i + width]
-        if i in blurred:
-            img = cv2.GaussianBlur(img, (0, 0), 2.5)
-        img = np.clip(img * cov * gain, 0, 255).astype(np.uint8)
-        writer.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
-    writer.release()
-    return path
-
+                               frames_main, frames_metadata)
 
 BLURRED = frozenset(range(8, 14))
 
@@ -372,10 +336,10 @@ def test_brightness_inside_mask(video, tmp_path):
     assert dimmed == pytest.approx([0.5 * b for b in bright], rel=0.05)
 
 
-# -------------------------------------------------------------------------------- main()
+# -------------------------------------------------------------------------------- frames_main()
 def test_main_writes_table(video, tmp_path):
     out = tmp_path / "v01"
-    table_path = main(video, out / "images", out / "frames.parquet", out / "mask.png",
+    table_path = frames_main(video, out / "images", out / "frames.parquet", out / "mask.png",
                       {"stride": 4, "jpeg_quality": 90})
     table = pq.read_table(table_path)
     assert table.column("frame").to_pylist() == [0, 4, 8, 12, 16]
@@ -384,8 +348,8 @@ def test_main_writes_table(video, tmp_path):
     assert meta["stride"] == 4 and meta["video"] == "v01.mp4"
     # Atomic write: no temporary files left beside the outputs.
     assert sorted(p.name for p in out.iterdir()) == ["frames.parquet", "images", "mask.png"]
-    with pytest.raises(ValueError, match="unknown frames option"):
-        main(video, out / "images", out / "frames.parquet", out / "mask.png", {"strid": 2})
+    with pytest.raises(ValueError, match="unknown frames settings: strid"):
+        frames_main(video, out / "images", out / "frames.parquet", out / "mask.png", {"strid": 2})
 
 
 def test_bad_parameters(video, tmp_path):

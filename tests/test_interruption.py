@@ -41,8 +41,9 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from test_frames import FPS, disc_coverage
-from test_workflow import (
+from cohorts import (
+    FPS,
+    disc_coverage,
     REPO,
     SNAKEMAKE,
     UNTIL,

@@ -33,7 +33,7 @@ from calyxcheck.localization import (
     filter_poses,
     finish_track,
     localize_video,
-    main,
+    localize_main,
     outside_mesh,
     contrast_normalized,
     predict_pose,
@@ -542,7 +542,7 @@ def test_main_writes_the_poses_of_a_frames_folder(world, reference, tmp_path):
                              "brightness": np.full(4, 100.0)}), d / "frames.parquet")
     CAM.save(tmp_path / "intrinsics.json")
     out = tmp_path / "poses" / "q.parquet"
-    summary = main(d, reference[0], tmp_path / "intrinsics.json", out, {"vocabulary_samples": 3000},
+    summary = localize_main(d, reference[0], tmp_path / "intrinsics.json", out, {"vocabulary_samples": 3000},
                    mesh=ph.inside)
     table = pq.read_table(out)
     rows = table.to_pylist()
@@ -552,7 +552,7 @@ def test_main_writes_the_poses_of_a_frames_folder(world, reference, tmp_path):
     meta = json.loads(table.schema.metadata[b"localization"])
     assert meta["n_frames"] == 4 and "index_s" in meta["timings_s"]
     with pytest.raises(LocalizationError, match="frames.parquet"):
-        main(tmp_path / "nowhere", reference[0], tmp_path / "intrinsics.json", out)
+        localize_main(tmp_path / "nowhere", reference[0], tmp_path / "intrinsics.json", out)
 
 
 def test_pnp_inlier_ratio_gate_rejects_and_accepts(world, index, reference):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from test_cohort import rows_of
+from cohorts import rows_of
 
 from calyxcheck.synth.cohort import synthesize
 

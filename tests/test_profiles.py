@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from test_workflow import make_cohort
+from cohorts import make_cohort
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).parent / "snakemake"

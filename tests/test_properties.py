@@ -38,7 +38,7 @@ import yaml
 from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
-from test_workflow import HEADER, SCHEMAS, write_tsv
+from cohorts import HEADER, SCHEMAS, write_tsv
 
 from calyxcheck.camera import camera_center, pose_to_qt, qt_to_pose
 from calyxcheck.io import SheetError
@@ -809,7 +809,7 @@ def _close(x, y) -> bool:
 @SOME
 @given(pose_tables(max_rows=20), thresholds, st.sampled_from([0.2, 0.5, 1.0]))
 def test_filtered_and_bridged_track_is_plausible(inside, table, th, max_gap_s):
-    """What localize's main() does (filters, then bridging with the same limits and mesh): every
+    """What localize_main() does (filters, then bridging with the same limits and mesh): every
     localized pose -- measured or interpolated -- is inside the mesh, each is within the speed
     limit of the previous localized one, and every quaternion is a unit one."""
     v, f = th

@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from calyxcheck.camera import Camera
-from calyxcheck.frames import frames_metadata, main as frames_main
+from calyxcheck.frames import frames_main, frames_metadata
 from calyxcheck.reconstruction import FrameSet, reconstruct, reference_camera
 from calyxcheck.registration import apply_similarity, umeyama
 from calyxcheck.synth.tower import images_to_video

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 import trimesh
 
-from calyxcheck.segmentation import (CTMesh, SegmentationError, build_ct_mesh, cli, main,
+from calyxcheck.segmentation import (CTMesh, SegmentationError, build_ct_mesh, cli, mesh_main,
                                      read_calyx_table, read_label_volume, write_ct_mesh)
 from calyxcheck.synth.anatomy import AnatomyParams
 from calyxcheck.synth.phantom import build_phantom
@@ -133,7 +133,7 @@ def nifti_run(files, tmp_path_factory):
     """The whole stage through :func:`main` on the NIfTI: (mesh, output paths)."""
     out = tmp_path_factory.mktemp("mesh")
     paths = (out / "ct_mesh.ply", out / "vertex_labels.parquet", out / "calyces.parquet")
-    mesh = main(files["nii"], files["tsv"], *paths, conf={})
+    mesh = mesh_main(files["nii"], files["tsv"], *paths, conf={})
     return mesh, paths
 
 
@@ -320,7 +320,7 @@ def test_calyx_table_label_missing_from_the_volume(tmp_path):
     ct = write_nifti(tmp_path / "ct.nii.gz", small_volume((1, 2, 3)), np.eye(4))
     tsv = write_tsv(tmp_path / "calyces.tsv", [(2, "upper"), (3, "middle"), (7, "lower")])
     with pytest.raises(SegmentationError) as err:
-        main(ct, tsv, tmp_path / "m.ply", tmp_path / "l.parquet", tmp_path / "c.parquet")
+        mesh_main(ct, tsv, tmp_path / "m.ply", tmp_path / "l.parquet", tmp_path / "c.parquet")
     msg = str(err.value)
     assert "7 ('lower')" in msg and "calyces.tsv" in msg and "ct.nii.gz" in msg
     assert not (tmp_path / "m.ply").exists()

@@ -9,8 +9,6 @@ bookkeeping never touches the repository.
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,109 +16,11 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from calyxcheck.camera import Camera
 from calyxcheck.frames import frames_metadata
-from calyxcheck.synth.charuco import BOARD_DEFAULT, write_calibration_set
 from calyxcheck.io import SheetError, read_sheet
 from calyxcheck.sheets import ID_PATTERN, check_id, load_samples, wildcard_regex
-from test_frames import write_disc_video
-
-REPO = Path(__file__).resolve().parents[1]
-SNAKEMAKE = Path(sys.executable).parent / "snakemake"
-SCHEMAS = REPO / "workflow" / "schemas"
-
-HEADER = ["video_id", "phantom_id", "role", "operator_id", "speed", "guidance", "session_date",
-          "scope_id", "path", "em_path"]
-VIDEO_ROWS = [
-    ["ref.1", "P1", "reference", "expert", "slow", "none", "2024-03-01", "scope-A", "videos/ref.1.mp4", ""],
-    ["q1", "P1", "query", "t01", "normal", "verbal", "2024-03-02", "scope-A", "videos/q1.mp4", "em/q1.tsv"],
-]
-N_FRAMES = {"ref.1": 12, "q1": 9}
-STRIDE = 3
-
-
-def write_tsv(path: Path, header, rows) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join("\t".join(r) for r in [header, *rows]) + "\n")
-    return path
-
-
-def make_cohort(root: Path, rows=None, extra_config=None, black=()) -> Path:
-    """Write videos, sheets and ``cohort.yaml`` under ``root``; return the config path."""
-    rows = VIDEO_ROWS if rows is None else rows
-    data = root / "data"
-    for i, row in enumerate(rows):
-        video = data / row[8]
-        if not video.exists() and row[8].endswith(".mp4"):
-            video.parent.mkdir(parents=True, exist_ok=True)
-            write_disc_video(video, n_frames=N_FRAMES.get(row[0], 8), seed=i,
-                             gain=0.0 if row[0] in black else 1.0)
-    write_tsv(data / "videos.tsv", HEADER, rows)
-    write_small_ct(data / "ct")
-    if not (data / "calibration" / "scope-A").exists():
-        write_calibration_set(data / "calibration" / "scope-A", Camera.endoscope(256), BOARD_DEFAULT,
-                              n_images=10, seed=0)
-    write_tsv(data / "phantoms.tsv", ["phantom_id", "ct_path", "calyx_table"],
-              [["P1", "ct/P1.nii.gz", "ct/P1_calyces.tsv"], ["P2", "ct/P2.nrrd", "ct/P2_calyces.tsv"]])
-    config = {
-        "samples": "data/videos.tsv",
-        "phantoms": "data/phantoms.tsv",
-        "results": "results",
-        "calibration": {"scopes": {"scope-A": "data/calibration/scope-A"}},
-        "frames": {"stride": STRIDE},
-        **(extra_config or {}),
-    }
-    path = root / "cohort.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
-
-
-def write_small_ct(folder: Path) -> None:
-    """A NIfTI (P1) and an NRRD (P2) label volume: a pelvis ball with two calyx balls."""
-    import nibabel as nib
-    import nrrd
-
-    folder.mkdir(parents=True, exist_ok=True)
-    g = np.indices((24, 24, 24)).transpose(1, 2, 3, 0) - 12.0
-    vol = np.zeros((24, 24, 24), np.uint8)
-    vol[np.linalg.norm(g, axis=-1) < 7] = 1
-    for n, lab in enumerate((2, 3)):
-        vol[np.linalg.norm(g - [6, 8 * n - 4, 0], axis=-1) < 3] = lab
-    affine = np.diag([0.5, 0.5, 0.5, 1.0])
-    if not (folder / "P1.nii.gz").exists():
-        nib.save(nib.Nifti1Image(vol, affine), str(folder / "P1.nii.gz"))
-        nrrd.write(str(folder / "P2.nrrd"), vol, {"space": "left-posterior-superior",
-                                                  "space directions": np.diag([0.5, 0.5, 0.5]),
-                                                  "space origin": np.zeros(3)})
-    for p in ("P1", "P2"):
-        write_tsv(folder / f"{p}_calyces.tsv", ["label", "name"], [["2", "upper"], ["3", "lower"]])
-
-
-def config_of(root: Path) -> dict:
-    return yaml.safe_load((root / "cohort.yaml").read_text())
-
-
-# The hand-made cohort's disc videos cannot be reconstructed, so these tests stop the DAG at the
-# stages they exercise (the tiny synthetic cohort runs the whole pipeline elsewhere).
-UNTIL = ("--until", "frames", "mesh", "calibrate")
-
-
-def snakemake(root: Path, *args: str, profile: str = "none",
-              configfiles=("cohort.yaml",), until=UNTIL) -> subprocess.CompletedProcess:
-    cmd = [str(SNAKEMAKE), "-s", str(REPO / "Snakefile"), "-d", str(root),
-           "--configfile", *(str(root / c) for c in configfiles),
-           "--workflow-profile", profile, *args, *until]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-
-
-def plans_nothing(text: str) -> bool:
-    """A dry run that would run no job (with --until Snakemake prints an empty job table)."""
-    return "Nothing to be done" in text or re.search(r"^total\s+0$", text, re.M) is not None
-
-
-def output(proc: subprocess.CompletedProcess) -> str:
-    return proc.stdout + proc.stderr
-
+from cohorts import (HEADER, N_FRAMES, REPO, SCHEMAS, STRIDE, VIDEO_ROWS, config_of, make_cohort,
+                     output, plans_nothing, snakemake, write_tsv)
 
 # ============================================================================ sample sheets
 def load(root: Path, **kwargs):
@@ -160,8 +60,8 @@ def _stage_defaults():
                             registration, segmentation, thresholds, visibility, visitation)
 
     return {
-        "frames": (frames.default_conf, set()),
-        "mesh": ({**segmentation.default_conf, "calyx_labels": calyxlabels.default_conf}, set()),
+        "frames": (frames.DEFAULT_CONF, set()),
+        "mesh": ({**segmentation.DEFAULT_CONF, "calyx_labels": calyxlabels.DEFAULT_CONF}, set()),
         # num_threads: the rule gives Snakemake's threads
         "reconstruct": (reconstruction.DEFAULT_CONF, {"num_threads"}),
         "register": ({**registration.DEFAULT_CONF, **reference.STAGE_CONF}, set()),

@@ -45,7 +45,7 @@ def main() -> int:
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--presets", default="tiny,demo,paper",
                     help="whose anatomy families (comma-separated)")
-    ap.add_argument("--conf", default="{}", help="JSON overrides of calyxlabels.default_conf")
+    ap.add_argument("--conf", default="{}", help="JSON overrides of calyxlabels.DEFAULT_CONF")
     ap.add_argument("--min-dice", type=float, default=0.85)
     ap.add_argument("--real", type=Path, help="a real one-segment segmentation to label too")
     ap.add_argument("--qa", type=Path, help="where to write the real segmentation's QA picture")

@@ -69,7 +69,7 @@ def run(video: Path, camera: Camera, size: int, work: Path, folder: Path, ref_ce
     name = f"sinus-{size or 'full'}"
     d = work / name
     t0 = time.perf_counter()
-    table = frames_stage.main(video, d / "images", d / "frames.parquet", d / "mask.png",
+    table = frames_stage.frames_main(video, d / "images", d / "frames.parquet", d / "mask.png",
                               {"stride": 1, "max_size": size})
     t_frames = time.perf_counter() - t0
     meta = frames_stage.frames_metadata(table)
@@ -122,7 +122,7 @@ def run(video: Path, camera: Camera, size: int, work: Path, folder: Path, ref_ce
     (ref / "sfm_ct").unlink(missing_ok=True)
     (ref / "sfm_ct").symlink_to("sfm")
     t0 = time.perf_counter()
-    localization.main(d, ref, intr, d / "poses.parquet", threads=2)
+    localization.localize_main(d, ref, intr, d / "poses.parquet", threads=2)
     row["localize_s_per_frame"] = (time.perf_counter() - t0) / n_images
     loc = measured_centres(pq.read_table(d / "poses.parquet"))
     mean, worst = fit(loc)

@@ -21,7 +21,7 @@ import logging
 import sys
 from pathlib import Path
 
-from calyxcheck.reconstruction import main as reconstruct_main
+from calyxcheck.reconstruction import reconstruct_main
 
 
 def main(argv=None) -> int:

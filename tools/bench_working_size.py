@@ -64,12 +64,12 @@ def run(name: str, video: Path, intrinsics: Path, max_size: int, work: Path, ref
         conf: dict, gt: Path | None) -> dict:
     d = work / name
     t0 = time.perf_counter()
-    table = frames_stage.main(video, d / "images", d / "frames.parquet", d / "mask.png",
+    table = frames_stage.frames_main(video, d / "images", d / "frames.parquet", d / "mask.png",
                               {"stride": conf["stride"], "max_size": max_size}, threads=1)
     t_frames = time.perf_counter() - t0
     meta = frames_stage.frames_metadata(table)
     t0 = time.perf_counter()
-    localization.main(d, ref, intrinsics, d / "poses.parquet", conf["localize"],
+    localization.localize_main(d, ref, intrinsics, d / "poses.parquet", conf["localize"],
                       mesh=ref / "ct_mesh.ply", threads=2)
     t_loc = time.perf_counter() - t0
     poses = pq.read_table(d / "poses.parquet")
@@ -85,7 +85,7 @@ def run(name: str, video: Path, intrinsics: Path, max_size: int, work: Path, ref
         err = ground_truth_errors(poses, gt)
         row.update(err_median=float(np.median(err)), err_p90=float(np.percentile(err, 90)))
     row["_centres"] = measured_centres(poses)
-    vis = visibility.main(d / "poses.parquet", ref / "ct_mesh.ply", ref / "vertex_labels.parquet",
+    vis = visibility.visibility_main(d / "poses.parquet", ref / "ct_mesh.ply", ref / "vertex_labels.parquet",
                           ref / "calyces.parquet", intrinsics, d / "mask.png",
                           d / "visibility.parquet", frames_table=d / "frames.parquet").to_pydict()
     seen: dict[int, set] = {}
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
 
     data, results = args.cohort / "data", args.cohort / "results"
     config = yaml.safe_load((data / "config.yaml").read_text())
-    stride = int((config.get("frames") or {}).get("stride", frames_stage.default_conf["stride"]))
+    stride = int((config.get("frames") or {}).get("stride", frames_stage.DEFAULT_CONF["stride"]))
     conf = {"stride": stride, "localize": config.get("localize") or {}}
     phantom = args.video.rsplit("_", 1)[0]
     ref = results / "reference" / phantom

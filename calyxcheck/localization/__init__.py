@@ -73,7 +73,7 @@ from .filters import (
     too_fast,
 )
 from .localizer import contrast_normalized, localize_video, predict_pose
-from .entry import add_arguments, main, mesh_inside, run
+from .entry import add_arguments, localize_main, mesh_inside, run
 
 __all__ = [
     "DEFAULT_CONF",
@@ -87,7 +87,7 @@ __all__ = [
     "filter_poses",
     "finish_track",
     "localize_video",
-    "main",
+    "localize_main",
     "make_conf",
     "mesh_inside",
     "open_database_readonly",

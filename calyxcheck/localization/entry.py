@@ -1,4 +1,4 @@
-"""The workflow entry point of stage 'localize' (:func:`main`, called by
+"""The workflow entry point of stage 'localize' (:func:`localize_main`, called by
 ``scripts/localize.py``) and its command line (``calyxcheck localize``): the frames stage's
 output and a reference folder in, ``poses/{video}.parquet`` out.
 """
@@ -66,7 +66,7 @@ def _frame_source(frames_dir: Path):
     return table, image_dir, mask_path
 
 
-def main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Path,
+def localize_main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Path,
          out: str | Path, conf: dict | None = None, mesh: str | Path | InsideFn | None = None,
          threads: int = 1) -> dict:
     """Workflow entry: localize one query video and write ``poses/{video}.parquet``.
@@ -158,7 +158,7 @@ def add_arguments(ap) -> None:
 
 def run(args) -> int:
     """``calyxcheck localize`` from parsed :func:`add_arguments` arguments."""
-    s = main(args.frames, args.reference, args.intrinsics, args.out,
+    s = localize_main(args.frames, args.reference, args.intrinsics, args.out,
              json.loads(args.conf) if args.conf else None, mesh=args.mesh, threads=args.threads)
     print(f"localized {100 * s['localized_fraction']:.1f} % of {s['n_frames']} frames -> {args.out}")
     return 0
