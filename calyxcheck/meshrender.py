@@ -109,9 +109,9 @@ def render_mesh(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray,
     mask = camera.check_mask(mask)
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
-    uv, rays_cam, _ = index._grid_rays(camera, 1, mask)        # every mask pixel, cached
+    uv, rays_cam, _ = index.grid_rays(camera, 1, mask)        # every mask pixel, cached
     xx, yy = uv[:, 0].astype(int), uv[:, 1].astype(int)
-    face, bary, dist, dirs = index._cast(camera, R, t, rays_cam)
+    face, bary, dist, dirs = index.cast_rays(R, t, rays_cam)
     hit = face >= 0
     out = np.zeros((camera.height, camera.width, 3), np.uint8)
     if not hit.any():

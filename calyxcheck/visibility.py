@@ -323,8 +323,10 @@ class MeshIndex:
         out[ok] = np.asarray(self.calyx_ids, np.int32)[best[ok]]
         return out
 
-    def _grid_rays(self, camera: Camera, grid_step_px: int, mask: np.ndarray):
-        """Cached (uv (k, 2), rays_cam (k, 3), min_cos) of a camera, grid and mask."""
+    def grid_rays(self, camera: Camera, grid_step_px: int, mask: np.ndarray):
+        """The pixel rays of a grid inside the mask, cached per camera, grid and mask ->
+        (uv (k, 2) px, rays_cam (k, 3) unit camera-frame directions, min_cos: the cosine of the
+        widest viewing angle inside the mask)."""
         key = (camera, int(grid_step_px), hashlib.blake2b(np.packbits(mask).tobytes(),
                                                           digest_size=16).digest(), mask.shape)
         if key not in self._rays:
@@ -365,13 +367,16 @@ class MeshIndex:
             Distance along the ray from the camera centre to the hit, mm; ``inf`` on a miss.
         """
         mask = camera.check_mask(mask)
-        _, rays_cam, _ = self._grid_rays(camera, grid_step_px, mask)
-        face, _, depth, dirs = self._cast(camera, R, t, rays_cam)
+        _, rays_cam, _ = self.grid_rays(camera, grid_step_px, mask)
+        face, _, depth, dirs = self.cast_rays(R, t, rays_cam)
         origin = camera_center(np.asarray(R, float), np.asarray(t, float))
         hit_point = origin + dirs * np.where(np.isfinite(depth), depth, np.nan)[:, None]
         return face, hit_point, depth
 
-    def _cast(self, camera, R, t, rays_cam):
+    def cast_rays(self, R: np.ndarray, t: np.ndarray, rays_cam: np.ndarray):
+        """First hits of camera-frame rays from the pose ``R``, ``t`` (camera from CT, mm) ->
+        (face (k,) int, -1 on a miss; bary (k, 3); dist (k,) mm, inf on a miss; dirs (k, 3)
+        the rays in the CT frame)."""
         R = np.asarray(R, np.float64)
         dirs = rays_cam @ R  # R^T d per row: camera -> CT directions
         face, bary, dist = self.intersect(camera_center(R, np.asarray(t, np.float64)), dirs)
@@ -436,8 +441,8 @@ def seen_vertices(index: MeshIndex, camera: Camera, R: np.ndarray, t: np.ndarray
     mask = camera.check_mask(mask)
     R = np.asarray(R, np.float64)
     t = np.asarray(t, np.float64).reshape(3)
-    _, rays_cam, min_cos = index._grid_rays(camera, grid_step_px, mask)
-    face, bary, dist, dirs = index._cast(camera, R, t, rays_cam)
+    _, rays_cam, min_cos = index.grid_rays(camera, grid_step_px, mask)
+    face, bary, dist, dirs = index.cast_rays(R, t, rays_cam)
     ok = (face >= 0) & (dist <= max_view_depth_mm)
     # the lumen side of the wall faces the camera: the outward normal (pointing out of the
     # lumen, away from a camera inside it) points along the ray
