@@ -24,7 +24,7 @@ from cohorts import rows_of
 
 from calyxcheck.synth.cohort import synthesize
 
-pytestmark = pytest.mark.slow    # make test-all (and CI) runs it; make test leaves it out
+pytestmark = pytest.mark.slow    # generates a cohort and runs the whole workflow on it
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).parent / "snakemake"
@@ -111,18 +111,34 @@ def test_a_model_its_images_contradict_is_mapped_again(run, tmp_path):
     """Every camera of the reference model turned 8 degrees about a random axis, centres and
     points kept: the CT wall sees nothing wrong, but after the correction most points
     reproject far off their observations. The model is refused, the database is mapped again
-    with the next mapper seed (the rule's remap; ~2 min here), and that model passes its
-    checks, its cameras within 1 mm of the truth. (Demo seed 4 phantom B took this path.)"""
+    with the next mapper seed (the rule's remap), and that model passes its checks, its
+    cameras within 1 mm of the truth. (Demo seed 4 phantom B took this path.)
+
+    To keep it short (~40 s instead of ~85) the reference is cut to its EM-tracked video: the
+    model loses ref2's cameras and the keyframes table ref2's rows, so the remap maps ref1's
+    strided keyframes only (reconstruct.mapping_stride's own path) and registers the rest of
+    the real database by PnP, as a run does."""
     import numpy as np
+    import pyarrow.compute as pc
     import pycolmap
     from scipy.spatial.transform import Rotation
 
     from calyxcheck.reference import accuracy_main, register_main
 
     ref = run / "reference" / "phantom-A"
+    video = "phantom-A_ref1"
+    keyframes = pq.read_table(ref / "keyframes.parquet")
+    keyframes = keyframes.filter(pc.equal(keyframes["video_id"], video))
+    pq.write_table(keyframes, tmp_path / "keyframes.parquet")
+    mine = set(keyframes["name"].to_pylist())
     rec = pycolmap.Reconstruction(ref / "sfm")
+    for img in list(rec.images.values()):
+        if img.has_pose and img.name not in mine:
+            rec.deregister_frame(img.frame_id)
     rng = np.random.default_rng(0)
     for img in rec.images.values():
+        if not img.has_pose:
+            continue
         c = np.asarray(img.projection_center())
         axis = rng.normal(size=3)
         R = Rotation.from_rotvec(np.radians(8.0) * axis / np.linalg.norm(axis)).as_matrix() \
@@ -131,20 +147,20 @@ def test_a_model_its_images_contradict_is_mapped_again(run, tmp_path):
     (tmp_path / "sfm").mkdir()
     rec.write(tmp_path / "sfm")
     data = run.parent / "data"
-    em = {"phantom-A_ref1": str(data / "em" / "phantom-A_ref1.tsv")}
+    em = {video: str(data / "em" / f"{video}.tsv")}
     out_json, out_model = tmp_path / "registration.json", tmp_path / "sfm_ct"
     result = register_main(str(tmp_path / "sfm"), str(ref / "ct_mesh.ply"), str(out_json), str(out_model),
-                           {}, keyframes=str(ref / "keyframes.parquet"), em_tracks=em,
+                           {}, keyframes=str(tmp_path / "keyframes.parquet"), em_tracks=em,
                            remap={"database": str(ref / "database.db"), "image_root": str(run / "frames"),
                                   "summary": str(ref / "reconstruction.json"), "num_threads": 2})
     remap = result["remap"]
     assert remap["attempt"] == 1 and remap["seed"] == 1, remap
     assert "contradicts the images" in remap["refused"][0], remap
     assert result["checks"]["inconsistent_fraction"] <= 0.3, result["checks"]
-    assert result["checks"]["em"]["phantom-A_ref1"]["mean_mm"] <= 1.5, result["checks"]
-    gt = {v: str(data / "ground_truth" / "poses" / f"{v}.parquet") for v in ("phantom-A_ref1", "phantom-A_ref2")}
+    assert result["checks"]["em"][video]["mean_mm"] <= 1.5, result["checks"]
+    gt = {video: str(data / "ground_truth" / "poses" / f"{video}.parquet")}
     acc = accuracy_main(str(out_model), str(ref / "ct_mesh.ply"), str(ref / "reconstruction.json"),
-                        str(ref / "keyframes.parquet"), str(tmp_path / "accuracy.json"), em, gt,
+                        str(tmp_path / "keyframes.parquet"), str(tmp_path / "accuracy.json"), em, gt,
                         registration_json=str(out_json))
     assert acc["remapped"] == {"seed": 1, "attempt": 1}, acc
     assert acc["registered_fraction"] >= 0.9 and acc["gt_pose_error_mean_mm"] <= 1.0, acc
