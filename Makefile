@@ -1,7 +1,7 @@
 # calyxcheck — the two commands:
 #   make demo   set up, generate the synthetic demo cohort, run the whole pipeline
-#   make test   set up if needed, run the test suite (all but the slow end-to-end module, ~5 min)
-#   make test-all   the whole suite, the tiny end-to-end pipeline included (~15 min; what CI runs)
+#   make test   set up if needed, run the whole test suite (what CI runs)
+#   make test-fast   the edit-test loop: every test but the slow end-to-end ones (< 3 min)
 # Set-up is idempotent: .venv is created once and reinstalled only when pyproject.toml changes.
 
 PYTHON   ?= python3
@@ -16,7 +16,7 @@ BENCH_DIR ?= bench
 DEMO_OUT ?= results/demo
 SEED     ?= 7
 
-.PHONY: demo test test-all bench setup system-deps browser lint clean-demo
+.PHONY: demo test test-fast test-all bench setup system-deps browser lint clean-demo
 
 setup: $(STAMP)
 
@@ -79,14 +79,17 @@ demo: $(STAMP) system-deps $(DEMO_DIR)/config.yaml
 
 PYTEST := $(BIN)/pytest -q --durations=12 -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
-# the edit-test loop: every test but those marked slow (tests/test_pipeline_tiny.py, which
-# generates a cohort and runs the whole workflow on it: ~13 min on two cores on its own)
+# the whole suite, the slow end-to-end modules included; CI (.ci/run) runs this
 test: $(STAMP) system-deps browser
+	$(PYTEST)
+
+# the edit-test loop: every test but those marked slow (end to end: Snakemake jobs, a generated
+# cohort, a whole reference; or over ~10 s: `.venv/bin/pytest -m slow --collect-only -q` lists them)
+test-fast: $(STAMP) system-deps browser
 	$(PYTEST) -m "not slow"
 
-# everything, the slow end-to-end module included; CI (.ci/run) runs this
-test-all: $(STAMP) system-deps browser
-	$(PYTEST)
+# the same as make test (its earlier name for the whole suite)
+test-all: test
 
 # the benchmark (not CI): the demo seed's cohort in $(BENCH_DIR)/, the whole workflow, per-step
 # seconds, frames/s and peak RSS, stage 2 again in process (median of 3), accuracy -> bench.json

@@ -55,6 +55,8 @@ from calyxcheck.reconstruction import FrameSet, ReconstructionError, reconstruct
 from calyxcheck.registration import RegistrationError, register_to_mesh
 from calyxcheck.sheets import check_id
 
+pytestmark = pytest.mark.slow    # runs Snakemake on broken cohorts (dry runs and real jobs)
+
 DEFAULT_PROFILE = str(REPO / "profiles" / "default")
 
 

@@ -249,6 +249,7 @@ def test_a_branch_that_owns_no_lumen_goes_back_to_the_pelvis():
 @pytest.mark.skipif(not REAL.is_file(), reason=f"{REAL} is absent: the real phantom segmentation "
                                                "is development data in ../shared/data, not part "
                                                "of a clone")
+@pytest.mark.slow    # the real 512x512x324 segmentation (~13 s)
 def test_real_phantom_segmentation_gets_calyx_labels(tmp_path):
     """The real phantom's one-segment CT (dilated, 39 mL): a watertight mesh with 7-13 calyces
     (the range of real collecting systems) that are each a connected part of the wall."""

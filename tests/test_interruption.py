@@ -43,15 +43,17 @@ import pyarrow.parquet as pq
 import pytest
 from cohorts import (
     FPS,
-    disc_coverage,
     REPO,
     SNAKEMAKE,
     UNTIL,
+    disc_coverage,
     make_cohort,
     output,
     plans_nothing,
     snakemake,
 )
+
+pytestmark = pytest.mark.slow    # runs Snakemake jobs, kills and reruns them
 
 LONG_VIDEO = "q1"
 LONG_FRAMES, SCALE = 900, 3

@@ -20,6 +20,8 @@ import pytest
 import yaml
 from cohorts import make_cohort
 
+pytestmark = pytest.mark.slow    # Snakemake dry runs of the workflow profiles
+
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = Path(sys.executable).parent / "snakemake"
 SLURM = REPO / "profiles" / "slurm"

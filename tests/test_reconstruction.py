@@ -271,6 +271,7 @@ def test_the_global_mapper_holds_the_calibrated_intrinsics(world, tiny_ref, tmp_
     assert np.mean(err) < 0.5, np.mean(err)
 
 
+@pytest.mark.slow    # maps a reference twice (~10 s)
 def test_too_few_registered_frames_is_a_clear_failure(world, tmp_path):
     """Two unrelated stretches of video: at most one of them can be in the largest model. That
     incomplete model is mapped again once with the next mapper seed (which cannot help here),
@@ -401,6 +402,7 @@ def test_vocabulary_seeding_is_scipys_kmeans_pp_pick_for_pick():
         np.testing.assert_array_equal(ours, scipy_)
 
 
+@pytest.mark.slow    # maps the database twice (~14 s)
 def test_a_strided_mapping_that_falls_short_is_redone_with_every_keyframe(tiny_ref, tmp_path):
     """Where the strided model holds fewer than ``incomplete_below_fraction`` of the keyframes
     (here forced by a bound no model meets), the pairs are formed, matched and mapped again

@@ -275,6 +275,7 @@ def _hinge_second_video(rec, rows, first: int, angle_deg: float, scale: float):
             for k, r in enumerate(rows)]
 
 
+@pytest.mark.slow    # ~10 s
 def test_a_run_with_no_break_to_the_anchor_is_placed_from_the_points_it_shares():
     """Two videos, each one run, every run a group of its own (``runs_as_groups``, as register
     sets it when the longest run started the registration): the second video's part of the

@@ -25,6 +25,8 @@ from calyxcheck.synth.render import Scene, render_frame
 from calyxcheck.synth.texture import WallTexture
 from calyxcheck.synth.trajectory import generate_trajectory
 
+pytestmark = pytest.mark.slow    # generates and renders cohorts end to end
+
 SEEDS = [0, 1, 2, 5]
 TINY = AnatomyParams(n_minor=(4, 4), n_major=(2, 2))
 

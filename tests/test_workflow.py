@@ -270,6 +270,7 @@ def test_lint_is_clean(cohort):
     assert lines == ["Congratulations, your workflow is in a good condition!"], text
 
 
+@pytest.mark.slow    # runs the workflow's jobs
 def test_run_frames(ran):
     for video, n in N_FRAMES.items():
         out = ran / "results" / "frames" / video
@@ -286,6 +287,7 @@ def test_run_frames(ran):
         assert (ran / "results" / "benchmarks" / "frames" / f"{video}.tsv").is_file()
 
 
+@pytest.mark.slow    # runs the workflow's jobs
 def test_given_masks_of_the_scope_and_of_the_sheet(tmp_path):
     """calibration.scopes.<id>.mask is used for the scope's videos, a sheet's mask_path wins."""
     import cv2
@@ -314,12 +316,14 @@ def test_given_masks_of_the_scope_and_of_the_sheet(tmp_path):
     assert proc.returncode != 0 and "mask_path: field-of-view mask not found" in output(proc)
 
 
+@pytest.mark.slow    # runs the workflow's jobs
 def test_dry_run_after_run_plans_nothing(ran):
     proc = snakemake(ran, "-n")
     assert proc.returncode == 0, output(proc)
     assert plans_nothing(output(proc)), output(proc)
 
 
+@pytest.mark.slow    # runs the workflow's jobs
 def test_changed_param_reruns_exactly_those_jobs(ran):
     # A second config file overrides the first key by key, as a user's override would.
     (ran / "stride2.yaml").write_text("frames: {stride: 2}\n")
@@ -330,6 +334,7 @@ def test_changed_param_reruns_exactly_those_jobs(ran):
     assert "Params have changed" in text, text
 
 
+@pytest.mark.slow    # runs the workflow's jobs
 def test_default_profile(ran):
     proc = snakemake(ran, "-n", profile=str(REPO / "profiles" / "default"))
     assert proc.returncode == 0, output(proc)
@@ -351,6 +356,7 @@ def test_bad_config_is_rejected(tmp_path):
     assert "stride" in output(proc)
 
 
+@pytest.mark.slow    # runs the workflow's jobs
 def test_one_bad_video_does_not_stop_the_others(tmp_path):
     make_cohort(tmp_path, black={"q1"})
     proc = snakemake(tmp_path, "--cores", "2", "--keep-going")
