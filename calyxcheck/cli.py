@@ -29,9 +29,9 @@ def _frames(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     table = frames_main(args.video, out / "images", out / "frames.parquet", out / "mask.png",
-                 {"stride": args.stride, "image_format": args.format,
-                  **({} if args.max_size is None else {"max_size": args.max_size})},
-                 given_mask=args.mask)
+                        {"stride": args.stride, "image_format": args.format,
+                         **({} if args.max_size is None else {"max_size": args.max_size})},
+                        given_mask=args.mask)
     print(f"{pq.read_metadata(table).num_rows} frames -> {out}/images, {out}/frames.parquet, {out}/mask.png")
     return 0
 
@@ -95,9 +95,9 @@ def _reconstruct(args: argparse.Namespace) -> int:
     if len(set(names)) != len(names):
         raise ValueError(f"a frame folder is given twice: {' '.join(args.frames)}")
     s = reconstruct_main(names, [str(d / "frames.parquet") for d in dirs], [str(d / "mask.png") for d in dirs],
-             [str(d / "images") for d in dirs], args.intrinsics, roots[0], args.out,
-             json.loads(args.conf) if args.conf else {}, threads=args.threads,
-             em_tracks=_pairs(args.em, "--em"))
+                         [str(d / "images") for d in dirs], args.intrinsics, roots[0], args.out,
+                         json.loads(args.conf) if args.conf else {}, threads=args.threads,
+                         em_tracks=_pairs(args.em, "--em"))
     print(f"{s['n_registered']}/{s['n_keyframes']} keyframes registered ({s['n_points']} points, "
           f"{s['reprojection_px']:.2f} px) -> {args.out}")
     return 0

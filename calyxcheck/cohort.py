@@ -524,8 +524,8 @@ _PAGE_TABLES = [
 
 
 def cohort_report_main(db_path: str | os.PathLike, out_html: str | os.PathLike, *,
-                pictures: dict[str, str | os.PathLike], summary_json=None,
-                title: str = "calyxcheck cohort report") -> Path:
+                       pictures: dict[str, str | os.PathLike], summary_json=None,
+                       title: str = "calyxcheck cohort report") -> Path:
     """Workflow entry (rule ``cohort_report``): the self-contained cohort HTML page.
 
     Parameters

@@ -172,8 +172,8 @@ def evaluate_classification(visitation, annotations_tsv: str | os.PathLike, vide
 
 
 def evaluate_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike, video_id: str,
-         out_json: str | os.PathLike, gt_poses: str | None = None, em_track: str | None = None,
-         annotations: str | None = None, seed: int = 0) -> dict:
+                  out_json: str | os.PathLike, gt_poses: str | None = None, em_track: str | None = None,
+                  annotations: str | None = None, seed: int = 0) -> dict:
     """Workflow entry: write ``evaluation/{video}.json`` (see the module docstring)."""
     poses = pq.read_table(poses_parquet)
     visitation = pq.read_table(visitation_parquet)

@@ -956,8 +956,8 @@ def frames_metadata(table_or_path) -> dict:
 
 
 def frames_main(video_path: str | os.PathLike, image_dir: str | os.PathLike,
-         table_path: str | os.PathLike, mask_path: str | os.PathLike, conf: dict | None = None,
-         threads: int = 1, given_mask: str | os.PathLike | None = None) -> Path:
+                table_path: str | os.PathLike, mask_path: str | os.PathLike, conf: dict | None = None,
+                threads: int = 1, given_mask: str | os.PathLike | None = None) -> Path:
     """Run the stage: frames into ``image_dir``, the mask to ``mask_path``, the table to ``table_path``.
 
     Parameters
@@ -1013,7 +1013,7 @@ def cli(argv=None) -> int:
             "max_size": args.max_size}
     try:
         frames_main(args.video, args.out / "images", args.out / "frames.parquet", args.out / "mask.png",
-             conf, threads=args.threads, given_mask=args.mask)
+                    conf, threads=args.threads, given_mask=args.mask)
     except VideoError as e:
         logger.error("%s", e)
         return 2

@@ -1167,8 +1167,8 @@ def reference_camera(sets: list[FrameSet], intrinsics: str | Path) -> Camera:
 
 
 def reconstruct_main(videos: list[str], tables: list[str], masks: list[str], image_dirs: list[str],
-         intrinsics: str, frames_root: str, out_dir: str, conf: dict, threads: int = 1,
-         em_tracks: dict[str, str] | None = None) -> dict:
+                     intrinsics: str, frames_root: str, out_dir: str, conf: dict, threads: int = 1,
+                     em_tracks: dict[str, str] | None = None) -> dict:
     """Workflow entry: the frames stage's outputs of each reference video (and the EM tracks
     of the EM-tracked ones, video id -> TSV) -> the model."""
     cv2.setNumThreads(threads)

@@ -459,11 +459,11 @@ def wants_auto_labels(vol: LabelVolume, calyx_table_path) -> bool:
 
 
 def mesh_main(ct_path: str | os.PathLike, calyx_table_path: str | os.PathLike | None,
-         out_ply: str | os.PathLike, out_labels: str | os.PathLike,
-         out_calyces: str | os.PathLike, conf: dict | None = None, *,
-         space: str | None = None, out_segmentation: str | os.PathLike | None = None,
-         out_calyx_tsv: str | os.PathLike | None = None,
-         out_qa: str | os.PathLike | None = None) -> CTMesh:
+              out_ply: str | os.PathLike, out_labels: str | os.PathLike,
+              out_calyces: str | os.PathLike, conf: dict | None = None, *,
+              space: str | None = None, out_segmentation: str | os.PathLike | None = None,
+              out_calyx_tsv: str | os.PathLike | None = None,
+              out_qa: str | os.PathLike | None = None) -> CTMesh:
     """Run the stage: read the segmentation (and calyx table), label the calyces automatically
     where it has no per-calyx labels, mesh it, write the outputs.
 
@@ -564,9 +564,9 @@ def run(args: argparse.Namespace) -> int:
             "pelvis_label": args.pelvis_label}
     out = Path(args.out)
     mesh = mesh_main(args.ct, args.calyces, out / "ct_mesh.ply", out / "vertex_labels.parquet",
-                out / "calyces.parquet", conf, space=args.space,
-                out_segmentation=out / "calyx_labels.seg.nrrd",
-                out_calyx_tsv=out / "calyx_table.tsv", out_qa=out / "calyx_labels_qa.png")
+                     out / "calyces.parquet", conf, space=args.space,
+                     out_segmentation=out / "calyx_labels.seg.nrrd",
+                     out_calyx_tsv=out / "calyx_table.tsv", out_qa=out / "calyx_labels_qa.png")
     print(f"{len(mesh.vertices)} vertices, {len(mesh.faces)} triangles, "
           f"{'' if mesh.watertight else 'not '}watertight, {len(mesh.calyces)} calyces -> {out}")
     return 0

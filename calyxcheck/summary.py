@@ -163,10 +163,10 @@ def markdown(summary: dict, em_by_phantom: dict[str, dict] | None = None) -> str
 
 
 def summary_main(evaluation_jsons: dict[str, str | os.PathLike], out_json: str | os.PathLike,
-         out_md: str | os.PathLike, *, phantom_of: dict[str, str],
-         accuracy_jsons: dict[str, str | os.PathLike] | None = None,
-         gt_poses: dict[str, tuple[str, str]] | None = None, vs_thd=None,
-         thresholds_json: str | os.PathLike | None = None) -> dict:
+                 out_md: str | os.PathLike, *, phantom_of: dict[str, str],
+                 accuracy_jsons: dict[str, str | os.PathLike] | None = None,
+                 gt_poses: dict[str, tuple[str, str]] | None = None, vs_thd=None,
+                 thresholds_json: str | os.PathLike | None = None) -> dict:
     """Workflow entry (rule ``summary``).
 
     Parameters

@@ -178,7 +178,7 @@ def annotated_scores(tables: dict, annotations: str | os.PathLike):
 
 
 def thresholds_main(inputs: dict[str, dict], annotations: str | os.PathLike, out_json: str | os.PathLike,
-         visitation_conf: dict | None = None, conf: dict | None = None) -> dict:
+                    visitation_conf: dict | None = None, conf: dict | None = None) -> dict:
     """Workflow entry (rule ``thresholds``): score the annotated videos, cross-validate, write.
 
     Parameters

@@ -601,10 +601,10 @@ def load_camera_and_mask(intrinsics_json: str | os.PathLike,
 
 
 def visibility_main(poses_parquet: str | os.PathLike, ply_path: str | os.PathLike,
-         vertex_labels_path: str | os.PathLike, calyces_path: str | os.PathLike,
-         intrinsics_json: str | os.PathLike, mask_png: str | os.PathLike | None,
-         out_parquet: str | os.PathLike, conf: dict | None = None,
-         frames_table: str | os.PathLike | None = None) -> pa.Table:
+                    vertex_labels_path: str | os.PathLike, calyces_path: str | os.PathLike,
+                    intrinsics_json: str | os.PathLike, mask_png: str | os.PathLike | None,
+                    out_parquet: str | os.PathLike, conf: dict | None = None,
+                    frames_table: str | os.PathLike | None = None) -> pa.Table:
     """Run the stage for one video: read poses, mesh, camera and mask; write the table.
 
     Parameters
@@ -667,6 +667,6 @@ def run(args: argparse.Namespace) -> int:
             "min_surround_share": args.min_surround_share}
     d = Path(args.mesh_dir)
     table = visibility_main(args.poses, d / "ct_mesh.ply", d / "vertex_labels.parquet",
-                 d / "calyces.parquet", args.intrinsics, args.mask, args.out, conf)
+                            d / "calyces.parquet", args.intrinsics, args.mask, args.out, conf)
     print(f"{table.num_rows} (frame, calyx) rows -> {args.out}")
     return 0

@@ -253,8 +253,8 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
 
 
 def visitation_main(visibility_parquet: str | os.PathLike, poses_parquet: str | os.PathLike,
-         calyces_parquet: str | os.PathLike, video_id: str, out_parquet: str | os.PathLike,
-         conf: dict | None = None, thresholds_json: str | os.PathLike | None = None) -> pa.Table:
+                    calyces_parquet: str | os.PathLike, video_id: str, out_parquet: str | os.PathLike,
+                    conf: dict | None = None, thresholds_json: str | os.PathLike | None = None) -> pa.Table:
     """Run the stage for one video: read the three tables, score, write ``out_parquet``.
 
     Parameters

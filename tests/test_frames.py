@@ -340,7 +340,7 @@ def test_brightness_inside_mask(video, tmp_path):
 def test_main_writes_table(video, tmp_path):
     out = tmp_path / "v01"
     table_path = frames_main(video, out / "images", out / "frames.parquet", out / "mask.png",
-                      {"stride": 4, "jpeg_quality": 90})
+                             {"stride": 4, "jpeg_quality": 90})
     table = pq.read_table(table_path)
     assert table.column("frame").to_pylist() == [0, 4, 8, 12, 16]
     meta = frames_metadata(table_path)

@@ -543,7 +543,7 @@ def test_main_writes_the_poses_of_a_frames_folder(world, reference, tmp_path):
     CAM.save(tmp_path / "intrinsics.json")
     out = tmp_path / "poses" / "q.parquet"
     summary = localize_main(d, reference[0], tmp_path / "intrinsics.json", out, {"vocabulary_samples": 3000},
-                   mesh=ph.inside)
+                            mesh=ph.inside)
     table = pq.read_table(out)
     rows = table.to_pylist()
     assert [r["localized"] for r in rows] == [True] * 4, rows

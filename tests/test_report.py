@@ -283,8 +283,8 @@ def test_timeline_underlines_the_frames_with_the_scope_inside(world):
 def test_video_report_main_writes_the_png(world, tmp_path):
     f = world["files"]
     out = video_report_main(f["poses"], f["visitation"], f["visibility"], f["ply"], f["labels"],
-                      f["calyces"], tmp_path / "reports" / "vid-1.png", video_id="vid-1",
-                      operator="t-1")
+                            f["calyces"], tmp_path / "reports" / "vid-1.png", video_id="vid-1",
+                            operator="t-1")
     img = cv2.imread(str(out))
     assert img is not None and img.shape[1] == 2 * MARGIN_PX + 3 * 460 + 2 * GAP_PX
     assert not list(out.parent.glob(".*tmp*"))

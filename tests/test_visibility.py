@@ -54,7 +54,7 @@ def run_main(world, tmp_path_factory):
     out = tmp_path_factory.mktemp("vis") / "visibility" / "v.parquet"
     m = world["mesh"]
     table = visibility_main(world["poses_path"], m["ply"], m["labels"], m["calyces"], world["intrinsics"],
-                 world["mask_png"], out, conf={})
+                            world["mask_png"], out, conf={})
     return table, out
 
 
@@ -287,9 +287,9 @@ def test_camera_is_rescaled_to_the_mask(world, index, tmp_path):
     poses = world["poses"].slice(0, 40)
     pq.write_table(poses, tmp_path / "p.parquet")
     a = visibility_main(tmp_path / "p.parquet", m["ply"], m["labels"], m["calyces"],
-             tmp_path / "intrinsics.json", world["mask_png"], tmp_path / "a.parquet")
+                        tmp_path / "intrinsics.json", world["mask_png"], tmp_path / "a.parquet")
     b = visibility_main(tmp_path / "p.parquet", m["ply"], m["labels"], m["calyces"], world["intrinsics"],
-             world["mask_png"], tmp_path / "b.parquet")
+                        world["mask_png"], tmp_path / "b.parquet")
     assert a.select(["frame", "calyx_id", "n_seen"]).to_pylist() == \
         b.select(["frame", "calyx_id", "n_seen"]).to_pylist()
 

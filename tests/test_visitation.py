@@ -42,7 +42,7 @@ def world(tmp_path_factory):
 
 def run_main(world, out, conf=None, visibility=None, poses=None):
     return visitation_main(visibility or world["visibility_path"], poses or world["poses_path"],
-                world["mesh"]["calyces"], "trainee-1", out, conf)
+                           world["mesh"]["calyces"], "trainee-1", out, conf)
 
 
 def rows_by_calyx(table: pa.Table) -> dict[int, dict]:
@@ -238,18 +238,18 @@ def test_bad_inputs_name_the_file(world, tmp_path):
         pq.write_table(table, tmp_path / name)
     with pytest.raises(ValueError, match=r"vis\.parquet.*calyx id\(s\) \[40\].*cal\.parquet"):
         visitation_main(tmp_path / "vis.parquet", tmp_path / "poses.parquet", tmp_path / "cal.parquet",
-             "v", tmp_path / "out.parquet")
+                        "v", tmp_path / "out.parquet")
     pq.write_table(poses.drop_columns(["t_s"]), tmp_path / "poses_no_t.parquet")
     with pytest.raises(ValueError, match=r"poses_no_t\.parquet.*t_s"):
         visitation_main(world["visibility_path"], tmp_path / "poses_no_t.parquet",
-             world["mesh"]["calyces"], "v", tmp_path / "out.parquet")
+                        world["mesh"]["calyces"], "v", tmp_path / "out.parquet")
     pq.write_table(vis.drop_columns(["vertices"]), tmp_path / "vis_no_v.parquet")
     with pytest.raises(ValueError, match=r"vis_no_v\.parquet.*vertices"):
         visitation_main(tmp_path / "vis_no_v.parquet", tmp_path / "poses.parquet",
-             tmp_path / "cal.parquet", "v", tmp_path / "out.parquet")
+                        tmp_path / "cal.parquet", "v", tmp_path / "out.parquet")
     with pytest.raises(FileNotFoundError, match=r"missing\.parquet"):
         visitation_main(tmp_path / "missing.parquet", tmp_path / "poses.parquet",
-             tmp_path / "cal.parquet", "v", tmp_path / "out.parquet")
+                        tmp_path / "cal.parquet", "v", tmp_path / "out.parquet")
     assert not (tmp_path / "out.parquet").exists()
 
 
@@ -273,6 +273,6 @@ def test_a_video_with_no_localized_frame_misses_every_calyx(world, tmp_path, cap
                               world["intrinsics"], world["mask_png"], tmp_path / "vis.parquet")
     assert vis.num_rows == 0 and "every calyx" in caplog.text
     out = visitation_main(tmp_path / "vis.parquet", tmp_path / "poses.parquet", m["calyces"], "v",
-               tmp_path / "visit.parquet")
+                          tmp_path / "visit.parquet")
     assert out.num_rows == pq.read_table(m["calyces"]).num_rows
     assert not any(out["visited"].to_pylist()) and set(out["score"].to_pylist()) == {0.0}

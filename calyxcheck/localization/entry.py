@@ -67,8 +67,8 @@ def _frame_source(frames_dir: Path):
 
 
 def localize_main(frames_dir: str | Path, reference_dir: str | Path, intrinsics: str | Path,
-         out: str | Path, conf: dict | None = None, mesh: str | Path | InsideFn | None = None,
-         threads: int = 1) -> dict:
+                  out: str | Path, conf: dict | None = None, mesh: str | Path | InsideFn | None = None,
+                  threads: int = 1) -> dict:
     """Workflow entry: localize one query video and write ``poses/{video}.parquet``.
 
     Parameters
@@ -159,6 +159,6 @@ def add_arguments(ap) -> None:
 def run(args) -> int:
     """``calyxcheck localize`` from parsed :func:`add_arguments` arguments."""
     s = localize_main(args.frames, args.reference, args.intrinsics, args.out,
-             json.loads(args.conf) if args.conf else None, mesh=args.mesh, threads=args.threads)
+                      json.loads(args.conf) if args.conf else None, mesh=args.mesh, threads=args.threads)
     print(f"localized {100 * s['localized_fraction']:.1f} % of {s['n_frames']} frames -> {args.out}")
     return 0

@@ -684,10 +684,10 @@ def _draw_timeline(canvas: np.ndarray, tl_top: int, poses: pa.Table, visibility:
 
 
 def video_report_main(poses_parquet: str | os.PathLike, visitation_parquet: str | os.PathLike,
-                visibility_parquet: str | os.PathLike, ply_path: str | os.PathLike,
-                labels_parquet: str | os.PathLike, calyces_parquet: str | os.PathLike,
-                out_png: str | os.PathLike, *, video_id: str, operator: str = "",
-                view_px: int = 460) -> Path:
+                      visibility_parquet: str | os.PathLike, ply_path: str | os.PathLike,
+                      labels_parquet: str | os.PathLike, calyces_parquet: str | os.PathLike,
+                      out_png: str | os.PathLike, *, video_id: str, operator: str = "",
+                      view_px: int = 460) -> Path:
     """Read one video's tables and its phantom's mesh, and write ``reports/{video}.png``.
 
     Parameters
