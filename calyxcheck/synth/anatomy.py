@@ -23,20 +23,54 @@ FAR_MM = 1.0e3             # "very far" stand-in for +inf inside the smooth-min 
 
 
 @dataclass
+class Lobe:
+    """One more papilla's cup of a compound calyx (all mm): a sphere minus its papilla."""
+
+    center: np.ndarray          # (3,)
+    radius: float
+    papilla_center: np.ndarray  # (3,)
+    papilla_radius: float
+
+    def sdf(self, p: np.ndarray) -> np.ndarray:
+        """(n, 3) -> (n,) signed distance of the lobe, mm."""
+        d_sphere = np.linalg.norm(p - self.center, axis=1) - self.radius
+        d_pap = np.linalg.norm(p - self.papilla_center, axis=1) - self.papilla_radius
+        return np.maximum(d_sphere, -d_pap)
+
+
+@dataclass
 class Cup:
-    """The cup-shaped end of a minor calyx (all mm)."""
+    """The cup-shaped end of a minor calyx (all mm).
+
+    A simple calyx drains one papilla: one sphere with the papilla pushed into its far end. A
+    compound calyx (fused papillae, most often at the poles) drains two or three: ``lobes`` are
+    the further papillae's cups, blended into the first; the whole is one calyx, one label.
+    """
 
     center: np.ndarray          # (3,)
     axis: np.ndarray            # (3,) unit, pointing out of the infundibulum into the cup
     radius: float
     papilla_center: np.ndarray  # (3,)
     papilla_radius: float
+    lobes: list[Lobe] = field(default_factory=list)
+
+    @property
+    def compound(self) -> bool:
+        return bool(self.lobes)
+
+    def spheres(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (k, 3) and radii (k,) of the cup's spheres, mm: the first cup, then the lobes."""
+        c = np.array([self.center] + [lb.center for lb in self.lobes], float)
+        return c, np.array([self.radius] + [lb.radius for lb in self.lobes], float)
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
-        """(n, 3) -> (n,) signed distance of the cup (sphere minus papilla), mm."""
+        """(n, 3) -> (n,) signed distance of the cup (sphere minus papilla, and the lobes), mm."""
         d_sphere = np.linalg.norm(p - self.center, axis=1) - self.radius
         d_pap = np.linalg.norm(p - self.papilla_center, axis=1) - self.papilla_radius
-        return np.maximum(d_sphere, -d_pap)
+        d = np.maximum(d_sphere, -d_pap)
+        for lobe in self.lobes:
+            d = smooth_min(d, lobe.sdf(p), 1.0)
+        return d
 
 
 @dataclass
@@ -69,8 +103,9 @@ class Branch:
         r = self.radius.max()
         lo, hi = self.centerline.min(0) - r, self.centerline.max(0) + r
         if self.cup is not None:
-            lo = np.minimum(lo, self.cup.center - self.cup.radius)
-            hi = np.maximum(hi, self.cup.center + self.cup.radius)
+            c, rad = self.cup.spheres()
+            lo = np.minimum(lo, (c - rad[:, None]).min(axis=0))
+            hi = np.maximum(hi, (c + rad[:, None]).max(axis=0))
         return lo, hi
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
@@ -127,6 +162,7 @@ class Anatomy:
 
     branches: list[Branch]
     seed: int
+    pelvis_type: str = ""       # Sampaio's A1 | A2 | B1 | B2 (the varied family); "" classic
 
     @property
     def calyces(self) -> list[Branch]:
@@ -199,6 +235,17 @@ class Anatomy:
 # ---------------------------------------------------------------------- generation
 @dataclass(frozen=True)
 class AnatomyParams:
+    """What a generated collecting system draws from.
+
+    ``family`` picks the generator: ``classic`` (the first one: 2-3 major calyces, each ending
+    in a crown of simple minor calyces on tube-like infundibula; the ``tiny`` and ``demo``
+    presets) or ``varied`` (:mod:`calyxcheck.synth.kidneys`: Sampaio's pelvis types, 7-13 minor
+    calyces, compound calyces, short or long, narrow or wide infundibula; the ``paper`` and
+    ``varied`` presets). The defaults below are the classic family's; the varied family's are
+    :data:`calyxcheck.synth.kidneys.VARIED`, which reads ``calyx_depth`` as the infundibulum's
+    length.
+    """
+
     n_minor: tuple[int, int] = (5, 9)        # inclusive range of minor calyces
     n_major: tuple[int, int] = (2, 3)
     cup_radius: tuple[float, float] = (4.5, 5.5)        # 9–11 mm wide cups
@@ -206,6 +253,10 @@ class AnatomyParams:
     calyx_depth: tuple[float, float] = (15.0, 28.0)     # junction -> far wall of the cup
     p_hard_to_reach: float = 0.8             # chance that one lower-pole calyx turns back sharply
     min_wall_mm: float = 1.5                 # tissue kept between neighbouring calyces
+    family: str = "classic"
+
+
+FAMILIES = ("classic", "varied")
 
 
 def generate_anatomy(seed: int, params: AnatomyParams = AnatomyParams(), max_tries: int = 200) -> Anatomy:
@@ -214,6 +265,12 @@ def generate_anatomy(seed: int, params: AnatomyParams = AnatomyParams(), max_tri
     Raises RuntimeError if no non-overlapping layout is found in ``max_tries`` attempts (never
     observed for the default parameters).
     """
+    if params.family not in FAMILIES:
+        raise ValueError(f"unknown anatomy family {params.family!r}; choose one of {FAMILIES}")
+    if params.family == "varied":
+        from .kidneys import generate_varied
+
+        return generate_varied(seed, params, max_tries)
     rng = np.random.default_rng(seed)
     for _ in range(max_tries):
         anatomy = _try_generate(rng, params, seed)
@@ -312,33 +369,51 @@ def _make_minor(rng, prm: AnatomyParams, root: np.ndarray, major_dir: np.ndarray
 
 def _fits(br: Branch, branches: list[Branch], prm: AnatomyParams) -> bool:
     """True when the new calyx keeps ``min_wall_mm`` of tissue to every branch except its root."""
-    # the first few mm of a minor calyx merge with its parent by design
+    return all(c >= prm.min_wall_mm for c in clearances(br, branches))
+
+
+def clearances(br: Branch, branches: list[Branch]) -> list[float]:
+    """Tissue (mm) between a new calyx ``br`` and each of ``branches``, in their order.
+
+    The first few mm of a calyx merge with its parent by design, and siblings share their
+    junction, so those parts are left out: 5 mm, or ``2 r - 1.5`` mm for an infundibulum of
+    radius r over 3.25 mm at its root (two tubes of radius r that leave one point 60 degrees apart have a
+    1.5 mm wall between them after about 2 r + 1.5 mm, so wide infundibula merge over a
+    longer junction); the parent and the pelvis only have to stay clear of the cup."""
     s = _arclength(br.centerline)
-    own = br.centerline[s > 5.0]
-    own_r = br.radius[s > 5.0]
-    cup_pts = br.cup.center + br.cup.radius * _sphere_points(64)
+    junction = _junction_mm(br)
+    own = br.centerline[s > junction]
+    own_r = br.radius[s > junction]
+    centres, radii = br.cup.spheres()
+    cup_pts = np.concatenate([c + r * _sphere_points(64) for c, r in zip(centres, radii)])
+    out = []
     for other in branches:
         other_pts = other.centerline
         other_r = other.radius
         if other.parent == br.parent and other.kind == "minor":
-            # siblings share their junction: compare only the parts beyond it
-            keep = _arclength(other.centerline) > 5.0
+            keep = _arclength(other.centerline) > max(junction, _junction_mm(other))
             other_pts, other_r = other_pts[keep], other_r[keep]
         if other.cup is not None:
-            other_pts = np.concatenate([other_pts, other.cup.center[None]])
-            other_r = np.concatenate([other_r, [other.cup.radius]])
+            oc, orad = other.cup.spheres()
+            other_pts = np.concatenate([other_pts, oc])
+            other_r = np.concatenate([other_r, orad])
         tree = cKDTree(other_pts)
         if other is branches[br.parent] or other.kind == "pelvis":
-            # the parent major / pelvis only has to stay clear of the cup
             dist, idx = tree.query(cup_pts)
-            if np.any(dist - other_r[idx] < prm.min_wall_mm):
-                return False
+            out.append(float(np.min(dist - other_r[idx])))
             continue
-        for pts, r in ((own, own_r), (br.cup.center[None], np.array([br.cup.radius]))):
-            dist, idx = tree.query(pts)
-            if np.any(dist - r - other_r[idx] < prm.min_wall_mm):
-                return False
-    return True
+        gaps = []
+        for pts, r in ((own, own_r), (centres, radii)):
+            if len(pts):
+                dist, idx = tree.query(pts)
+                gaps.append(float(np.min(dist - r - other_r[idx])))
+        out.append(min(gaps))
+    return out
+
+
+def _junction_mm(br: Branch) -> float:
+    """Length (mm) of a calyx's start that merges with its parent and siblings."""
+    return max(5.0, 2.0 * float(br.radius[0]) - 1.5)
 
 
 def _arclength(line: np.ndarray) -> np.ndarray:

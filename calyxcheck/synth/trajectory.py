@@ -30,6 +30,8 @@ from .phantom import Phantom
 
 TIP_MM = 2.0
 FPS = 30.0
+CAMERA_MARGIN_MM = 0.6   # the classic family's clearance of the camera centre to the wall
+SCOPE_RADIUS_MM = 1.5    # the varied family's: a 9 Fr flexible ureteroscope's tip
 
 
 @dataclass(frozen=True)
@@ -154,13 +156,17 @@ def _sweep(path: _Path, center: np.ndarray, axis: np.ndarray, cone_deg: float, l
 # ---------------------------------------------------------------------- trajectory generation
 def generate_trajectory(phantom: Phantom, style: str, rng: np.random.Generator,
                         intents: dict[int, str] | None = None, erratic_stretches: int = 0,
-                        speed_scale: float = 1.0) -> Trajectory:
+                        speed_scale: float = 1.0,
+                        clearance_mm: float = CAMERA_MARGIN_MM) -> Trajectory:
     """A whole exploration of ``phantom`` in ``style`` (see module docstring).
 
     ``intents`` maps each calyx label to visit/glance/skip (default: visit all). The exploration
     starts in the ureter, sweeps the pelvis, then works through the major calyces and their minor
     calyces in a random order, and ends back in the pelvis. ``speed_scale`` multiplies the style's
     speeds and rotation cap (the short presets explore faster to keep videos short).
+    ``clearance_mm``: how far the camera centre keeps from the wall; above CAMERA_MARGIN_MM it
+    is the scope's radius, and a calyx whose infundibulum is too narrow for it is looked into
+    from its mouth instead of entered (its intent becomes ``look-in``).
     """
     anat = phantom.anatomy
     base = STYLES[style]
@@ -177,31 +183,74 @@ def generate_trajectory(phantom: Phantom, style: str, rng: np.random.Generator,
     _sweep(path, pel_c - up / np.linalg.norm(up) * 2.0, up / np.linalg.norm(up), 50.0,
            1.0 if style == "reference" else 0.5, st.cup_speed_mm, st.turn_deg, rng.uniform(0, 2 * np.pi))
 
-    majors = [i for i, b in enumerate(anat.branches) if b.kind == "major"]
-    for mi in rng.permutation(majors):
-        major = anat.branches[mi]
-        minors = [c for c in anat.calyces if c.parent == mi]
-        minors = [minors[i] for i in rng.permutation(len(minors))]
-        if all(intents[c.label] == "skip" for c in minors):
-            continue
-        path.move_to(major.centerline[0], _distal_tangents(major.centerline)[0], st.speed_mm, st.turn_deg)
-        path.follow(major.centerline, False, st.speed_mm, st.turn_deg)
-        for cal in minors:
-            how = intents[cal.label]
-            if how == "skip":
-                continue
-            if how == "glance":
-                _glance(path, major, cal, st, rng)
-            else:
-                _visit(path, cal, st, rng)
-        path.follow(major.centerline, True, st.speed_mm, st.turn_deg)
+    _explore(path, anat, 0, intents, st, rng, clearance_mm)
     path.move_to(pel_c, up, st.speed_mm, st.turn_deg)
 
     traj = _resample(path, st, rng, erratic_stretches, style)
-    traj.intent = dict(intents)
-    _keep_inside(traj, phantom)
+    traj.intent = {lab: ("look-in" if how == "visit" and not enterable(anat.branches[_index(anat, lab)],
+                                                                      clearance_mm) else how)
+                   for lab, how in intents.items()}
+    _keep_inside(traj, phantom, clearance_mm, strict=clearance_mm > CAMERA_MARGIN_MM)
     traj.in_calyx = calyx_of_points(anat, traj.position_mm)
     return traj
+
+
+def _index(anat: Anatomy, label: int) -> int:
+    return next(i for i, b in enumerate(anat.branches) if b.kind == "minor" and b.label == label)
+
+
+def enterable(cal: Branch, clearance_mm: float) -> bool:
+    """Whether a scope tip that must keep ``clearance_mm`` to the wall fits through a calyx's
+    infundibulum (its narrowest radius, with 0.3 mm to spare)."""
+    return float(cal.radius.min()) >= clearance_mm + 0.3
+
+
+def _explore(path: _Path, anat: Anatomy, node: int, intents: dict[int, str], st: Style, rng,
+             clearance_mm: float, minors: list[Branch] | None = None):
+    """Explore the subtree of branch ``node`` from its start: the major calyces below it in a
+    random order (each followed out, its own subtree explored, and followed back), then its
+    minor calyces (``minors``: in the order drawn for them) in a random order, each entered,
+    glanced into or looked into, or skipped. A major whose calyces are all skipped is passed
+    by; its minor calyces' order is drawn all the same, so a seed's random stream does not
+    depend on the intents."""
+    if minors is None:
+        minors = _shuffled_minors(anat, node, rng)
+    kids = [i for i, b in enumerate(anat.branches) if b.parent == node and b.kind == "major"]
+    for mi in (rng.permutation(kids) if kids else []):
+        major = anat.branches[mi]
+        order = _shuffled_minors(anat, mi, rng)
+        if all(intents[c.label] == "skip" for c in _calyces_below(anat, mi)):
+            continue
+        path.move_to(major.centerline[0], _distal_tangents(major.centerline)[0], st.speed_mm, st.turn_deg)
+        path.follow(major.centerline, False, st.speed_mm, st.turn_deg)
+        _explore(path, anat, mi, intents, st, rng, clearance_mm, order)
+        path.follow(major.centerline, True, st.speed_mm, st.turn_deg)
+    for cal in minors:
+        how = intents[cal.label]
+        if how == "skip":
+            continue
+        parent = anat.branches[cal.parent]
+        if how == "glance":
+            _glance(path, parent, cal, st, rng)
+        elif not enterable(cal, clearance_mm):
+            _look_in(path, parent, cal, st, rng, clearance_mm)
+        else:
+            _visit(path, cal, st, rng)
+
+
+def _shuffled_minors(anat: Anatomy, node: int, rng) -> list[Branch]:
+    """The minor calyces that branch ``node`` drains, in a random order (no draw if none)."""
+    minors = [c for c in anat.calyces if c.parent == node]
+    return [minors[i] for i in rng.permutation(len(minors))] if minors else []
+
+
+def _calyces_below(anat: Anatomy, node: int) -> list[Branch]:
+    """The minor calyces of branch ``node``'s subtree."""
+    out = []
+    for i, b in enumerate(anat.branches):
+        if b.parent == node:
+            out += [b] if b.kind == "minor" else _calyces_below(anat, i)
+    return out
 
 
 def _visit(path: _Path, cal: Branch, st: Style, rng):
@@ -210,24 +259,49 @@ def _visit(path: _Path, cal: Branch, st: Style, rng):
     base = cal.centerline[-1]
     _sweep(path, base, cup.axis, st.sweep_deg, st.sweep_loops, st.cup_speed_mm, st.turn_deg,
            rng.uniform(0, 2 * np.pi), advance_mm=0.35 * cup.radius)
+    for lobe in cup.lobes:      # a compound calyx: each further papilla's cup is swept too
+        lobe_axis = (lobe.center - base) / np.linalg.norm(lobe.center - base)
+        _sweep(path, base, lobe_axis, st.sweep_deg * 0.8, st.sweep_loops, st.cup_speed_mm,
+               st.turn_deg, rng.uniform(0, 2 * np.pi), advance_mm=0.35 * lobe.radius)
     for _ in range(int(st.hold_s * FPS)):
         path.add(base + cup.axis * 0.2, cup.axis, st.cup_speed_mm, st.turn_deg)
     path.follow(cal.centerline, True, st.speed_mm, st.turn_deg)
 
 
-def _glance(path: _Path, major: Branch, cal: Branch, st: Style, rng):
-    """Stop at the calyx's mouth, look in for a moment, turn away; never go in."""
-    root = major.centerline[-1]
+def _mouth(parent: Branch, cal: Branch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A calyx's root on its parent's centreline, the direction into its mouth (3 mm in), and
+    the parent's distal direction there."""
+    root = cal.centerline[0]
     mouth_dir = cal.centerline[min(len(cal.centerline) - 1, 12)] - root
     mouth_dir /= np.linalg.norm(mouth_dir)
-    back = root - _distal_tangents(major.centerline)[-1] * 1.5
+    j = int(np.argmin(np.linalg.norm(parent.centerline - root, axis=1)))
+    return root, mouth_dir, _distal_tangents(parent.centerline)[j]
+
+
+def _glance(path: _Path, major: Branch, cal: Branch, st: Style, rng):
+    """Stop at the calyx's mouth, look in for a moment, turn away; never go in."""
+    root, mouth_dir, along = _mouth(major, cal)
+    back = root - along * 1.5
     path.move_to(back, mouth_dir, st.speed_mm, st.turn_deg)
     n_hold = int(rng.uniform(0.5, 1.0) * FPS)
     for k in range(n_hold):
         wob = 0.08 * np.sin(2 * np.pi * k / n_hold) * np.array(_perp_basis(mouth_dir)[0])
         path.add(back, mouth_dir + wob, st.cup_speed_mm, st.turn_deg)
-    path.move_to(root - _distal_tangents(major.centerline)[-1] * 0.5,
-                 _distal_tangents(major.centerline)[-1], st.speed_mm, st.turn_deg)
+    path.move_to(root - along * 0.5, along, st.speed_mm, st.turn_deg)
+
+
+def _look_in(path: _Path, parent: Branch, cal: Branch, st: Style, rng, clearance_mm: float):
+    """A calyx whose infundibulum is narrower than the scope: bring the tip to its mouth as
+    far as the parent's lumen allows, look in along the infundibulum with a small sweep, and
+    back out. The annotation calls this ``look-in``."""
+    root, mouth_dir, along = _mouth(parent, cal)
+    reach = max(float(parent.radius.min()) - clearance_mm, 0.0)   # tip towards the mouth
+    pivot = root + mouth_dir * reach - mouth_dir * TIP_MM
+    path.move_to(pivot, mouth_dir, st.speed_mm, st.turn_deg)
+    _sweep(path, pivot, mouth_dir, 10.0, 1.0, st.cup_speed_mm, st.turn_deg, rng.uniform(0, 2 * np.pi))
+    for _ in range(int(max(st.hold_s, 0.3) * FPS)):
+        path.add(pivot, mouth_dir, st.cup_speed_mm, st.turn_deg)
+    path.move_to(root - along * 0.5, along, st.speed_mm, st.turn_deg)
 
 
 def _resample(path: _Path, st: Style, rng, erratic_stretches: int, style: str) -> Trajectory:
@@ -281,11 +355,15 @@ def _smooth_noise(rng, n: int, amp: float, sigma: float) -> np.ndarray:
     return amp * x / (x.std() + 1e-12)
 
 
-def _keep_inside(traj: Trajectory, phantom: Phantom, margin_mm: float = 0.6):
+def _keep_inside(traj: Trajectory, phantom: Phantom, margin_mm: float = CAMERA_MARGIN_MM,
+                 strict: bool = False):
     """Pull any camera centre that pokes through the wall (tight bends) back towards the lumen.
 
     The correction moves the camera along the negative viewing direction, as a scope tip that
-    touches the wall springs back; frames are fixed one by one until all are inside.
+    touches the wall springs back; frames are fixed one by one until all are inside. With
+    ``strict`` (a scope of radius ``margin_mm``), centres still closer than ``margin_mm`` to
+    the wall are then pushed along the wall's normal until the whole tip is clear of it.
+    Raises RuntimeError when a camera stays outside the lumen (or, strict, too close).
     """
     for _ in range(20):
         bad = ~phantom.inside(traj.position_mm, margin_mm)
@@ -294,6 +372,23 @@ def _keep_inside(traj: Trajectory, phantom: Phantom, margin_mm: float = 0.6):
         look = traj.R[bad, 2]
         traj.position_mm[bad] -= 0.3 * look
         traj.t[bad] = -np.einsum("nij,nj->ni", traj.R[bad], traj.position_mm[bad])
+    if strict:
+        for _ in range(20):
+            bad = ~phantom.inside(traj.position_mm, margin_mm)
+            if not bad.any():
+                return
+            p = traj.position_mm[bad]
+            d = phantom.anatomy.sdf(p)
+            h = 0.05
+            grad = np.stack([(phantom.anatomy.sdf(p + h * e) - phantom.anatomy.sdf(p - h * e)) / (2 * h)
+                             for e in np.eye(3)], axis=1)
+            grad /= np.linalg.norm(grad, axis=1, keepdims=True) + 1e-12
+            traj.position_mm[bad] = p - grad * (d + margin_mm + 0.05)[:, None]
+            traj.t[bad] = -np.einsum("nij,nj->ni", traj.R[bad], traj.position_mm[bad])
+        bad = ~phantom.inside(traj.position_mm, margin_mm * 0.95)
+        if bad.any():
+            raise RuntimeError(f"{bad.sum()} camera positions closer than {margin_mm} mm to the wall")
+        return
     bad = ~phantom.inside(traj.position_mm, 0.0)
     if bad.any():
         raise RuntimeError(f"{bad.sum()} camera positions outside the lumen")
