@@ -17,7 +17,8 @@ def _synth(args: argparse.Namespace) -> int:
 
     cfg = synthesize(args.out, preset=args.preset, seed=args.seed, results=args.results,
                      workers=args.workers, max_frames=args.max_frames, texture=args.texture,
-                     phantoms=args.phantoms, trainees=args.trainees, image_px=args.image_px)
+                     phantoms=args.phantoms, trainees=args.trainees, image_px=args.image_px,
+                     realism=args.realism)
     print(f"cohort ready: snakemake --cores 2 --configfile {cfg}")
     return 0
 
@@ -153,7 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("synth", help="write a synthetic cohort with ground truth")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--preset", choices=["tiny", "demo", "paper"], default="demo")
+    s.add_argument("--preset", choices=["tiny", "demo", "varied", "paper"], default="demo",
+                   help="tiny: CI; demo: make demo; varied: the demo's size in varied anatomies "
+                        "(7-13 calyces, Sampaio's pelvis types, compound calyces); paper: the "
+                        "paper's experiment in varied anatomies")
+    s.add_argument("--realism", choices=["standard", "hard"], default="standard",
+                   help="hard: wet-wall highlights, turbid saline, particles and bubbles, a "
+                        "noisier sensor and a tower recorder's compression")
     s.add_argument("--results", default=None, help="results folder for the config (default OUT/results)")
     s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     s.add_argument("--max-frames", type=int, default=None, help="cap each video (quick looks, tests)")

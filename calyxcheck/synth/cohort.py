@@ -31,7 +31,9 @@ import numpy as np
 from ..camera import Camera, pose_to_qt
 from .anatomy import AnatomyParams
 from .phantom import Phantom, build_phantom
-from .trajectory import FPS, Trajectory, generate_trajectory, trainee_intents
+from .kidneys import VARIED
+from .trajectory import (CAMERA_MARGIN_MM, FPS, SCOPE_RADIUS_MM, Trajectory, generate_trajectory,
+                         enterable, trainee_intents)
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +52,7 @@ class Preset:
     missing_recordings: int = 0      # trainee videos that were never recorded
     texture: str = "realistic"
     n_calibration_images: int = 20
+    clearance_mm: float = CAMERA_MARGIN_MM   # camera centre to wall; SCOPE_RADIUS_MM: a scope
 
 
 PRESETS = {
@@ -58,9 +61,13 @@ PRESETS = {
                    query_speed=1.2, n_calibration_images=14),
     # make demo: two phantoms, three trainees, 20–40 s videos
     "demo": Preset(2, 3, 256, AnatomyParams(n_minor=(5, 6)), reference_speed=1.6),
-    # the paper's experiment: 4 phantoms, 4 trainees with one recording missing (15 videos)
-    "paper": Preset(4, 4, 320, AnatomyParams(n_minor=(5, 9)), reference_speed=1.0, query_speed=0.6,
-                    missing_recordings=1),
+    # the demo's size with the varied anatomies (7-13 calyces, Sampaio's pelvis types, compound
+    # calyces, infundibula 2-8 mm wide) and a 3 mm scope: 35-80 s videos
+    "varied": Preset(2, 3, 256, VARIED, reference_speed=1.6, clearance_mm=SCOPE_RADIUS_MM),
+    # the paper's experiment: 4 phantoms, 4 trainees with one recording missing (15 videos),
+    # in varied anatomies
+    "paper": Preset(4, 4, 320, VARIED, reference_speed=1.0, query_speed=0.6,
+                    missing_recordings=1, clearance_mm=SCOPE_RADIUS_MM),
 }
 
 
@@ -83,12 +90,15 @@ class VideoPlan:
 _WORKER: dict = {}
 
 
-def _worker_init(scenes: dict, camera: Camera, texture: str):
-    _WORKER.update(scenes=scenes, built={}, camera=camera, texture=texture)
+def _worker_init(scenes: dict, camera: Camera, texture: str, realism: str = "standard",
+                 media: dict | None = None):
+    _WORKER.update(scenes=scenes, built={}, media=media or {}, camera=camera, texture=texture,
+                   realism=realism)
 
 
 def _scene(phantom_id: str):
     from .render import Scene
+    from .saline import Optics
     from .texture import WallTexture
     import trimesh
 
@@ -97,25 +107,43 @@ def _scene(phantom_id: str):
         wall = trimesh.Trimesh(d["wall_v"], d["wall_f"], process=False)
         stones = trimesh.Trimesh(d["stone_v"], d["stone_f"], process=False) if len(d["stone_f"]) else None
         tex = WallTexture.bake(d["seed"], d["lo"], d["hi"], _WORKER["texture"])
-        _WORKER["built"][phantom_id] = Scene(wall, stones, tex)
+        optics = Optics.draw(d["seed"]) if _WORKER["realism"] == "hard" else None
+        _WORKER["built"][phantom_id] = Scene(wall, stones, tex, optics)
     return _WORKER["built"][phantom_id]
 
 
 def _render_chunk(job):
-    """Render frames [f0, f1) of one video; returns (frames uint8 (k,h,w,3), n_subframes (k,))."""
+    """Render frames [f0, f1) of one video.
+
+    Returns frames uint8 (k, h, w, 3), n_subframes (k,), compressed bytes per frame (k,; 0 at
+    the standard level) and, at the hard level, the chunk's middle frame rendered at the
+    standard level for the contact sheet (else None)."""
+    import copy
+
     from .render import render_frame
 
     phantom_id, video_seed, R, t, f0, erratic = job
-    scene, cam = _scene(phantom_id), _WORKER["camera"]
-    out, subs = [], []
+    scene, cam, realism = _scene(phantom_id), _WORKER["camera"], _WORKER["realism"]
+    medium = _WORKER["media"].get(video_seed)
+    out, subs, sizes = [], [], []
     for i in range(1, len(t)):   # row 0 is the previous frame's pose (or a copy for frame 0)
         rng = np.random.default_rng([video_seed, f0 + i - 1])
         prev = (R[i - 1], t[i - 1]) if f0 + i - 1 > 0 else None
         fr = render_frame(scene, cam, R[i], t[i], rng, prev_pose=prev,
-                          shutter=0.5 if erratic[i] else 0.25)
+                          shutter=0.5 if erratic[i] else 0.25, realism=realism, medium=medium,
+                          frame_index=f0 + i - 1)
         out.append(fr.image)
         subs.append(fr.n_subframes)
-    return np.stack(out), np.array(subs)
+        sizes.append(fr.n_bytes)
+    twin = None
+    if realism == "hard":
+        i = (len(t) - 1) // 2 + 1          # the frame the contact sheet samples
+        plain = copy.copy(scene)
+        plain.optics = None
+        twin = render_frame(plain, cam, R[i], t[i], np.random.default_rng([video_seed, f0 + i - 1]),
+                            prev_pose=(R[i - 1], t[i - 1]) if f0 + i - 1 > 0 else None,
+                            shutter=0.5 if erratic[i] else 0.25).image
+    return np.stack(out), np.array(subs), np.array(sizes), twin
 
 
 # ---------------------------------------------------------------------- planning
@@ -145,7 +173,8 @@ def plan_videos(preset: Preset, phantom_ids: list[str], rng: np.random.Generator
 def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: str | Path | None = None,
                workers: int | None = None, max_frames: int | None = None,
                texture: str | None = None, phantoms: int | None = None,
-               trainees: int | None = None, image_px: int | None = None) -> Path:
+               trainees: int | None = None, image_px: int | None = None,
+               realism: str = "standard") -> Path:
     """Generate a whole cohort into ``out`` and return the path of its ``config.yaml``.
 
     Parameters
@@ -157,6 +186,10 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     workers : render processes (default: all cores).
     max_frames : cap each video at this many frames (quick looks and tests).
     texture : override the preset's wall texture (``realistic`` | ``dense``).
+    realism : ``standard`` (default) or ``hard``: wet-wall highlights from the tip's light
+        guides, turbid saline, floating particles and bubbles, a noisier sensor and a tower
+        recorder's compression (:mod:`calyxcheck.synth.saline`); the contact sheet then shows
+        each sample at both levels.
     phantoms, trainees : override the preset's counts (e.g. one ``paper`` phantom with no
         trainees for the stage-1 benchmark). The first phantoms and their reference and
         expert videos are the same as in the whole preset's cohort of that seed.
@@ -171,6 +204,10 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
     pr = PRESETS[preset]
+    from .saline import REALISMS
+
+    if realism not in REALISMS:
+        raise ValueError(f"unknown realism {realism!r}; choose one of {list(REALISMS)}")
     if texture is not None:
         pr = replace(pr, texture=texture)
     if image_px is not None:
@@ -218,7 +255,8 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
         vrng = np.random.default_rng(plan.seed)
         intents = trainee_intents(ph.anatomy, vrng) if plan.style == "trainee" else None
         speed = pr.reference_speed if plan.style == "reference" else pr.query_speed
-        tr = generate_trajectory(ph, plan.style, vrng, intents, plan.erratic, speed_scale=speed)
+        tr = generate_trajectory(ph, plan.style, vrng, intents, plan.erratic, speed_scale=speed,
+                                 clearance_mm=pr.clearance_mm)
         if max_frames is not None and tr.n_frames > max_frames:
             tr = _truncate(tr, max_frames)
         trajs[plan.video_id] = tr
@@ -248,9 +286,20 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     samples: dict[str, list] = {p.video_id: [] for p in plans}
     t_render = time.perf_counter()
     done = 0
+    n_bytes = 0
+    twins: dict[str, list] = {p.video_id: [] for p in plans}
+    media = {}
+    if realism == "hard":
+        from .saline import Medium
+
+        media = {p.seed: Medium.draw(p.seed, *phantoms[p.phantom_id].anatomy.bbox(),
+                                     trajs[p.video_id].position_mm) for p in plans}
     with ProcessPoolExecutor(workers, initializer=_worker_init,
-                             initargs=(scenes, camera, pr.texture)) as pool:
-        for (frames, subs), vid in zip(pool.map(_render_chunk, jobs, chunksize=1), owners):
+                             initargs=(scenes, camera, pr.texture, realism, media)) as pool:
+        for (frames, subs, sizes, twin), vid in zip(pool.map(_render_chunk, jobs, chunksize=1), owners):
+            n_bytes += int(sizes.sum())
+            if twin is not None:
+                twins[vid].append(twin)
             if vid not in writers:
                 tmp = out / "videos" / f".{vid}.tmp.mp4"
                 writers[vid] = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), FPS,
@@ -275,9 +324,10 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
             _write_em(out, plan.video_id, trajs[plan.video_id], em_rng)
     _write_sheets(out, plans, phantoms, trajs)
     cfg = _write_config(out, results)
-    _contact_sheet(out / "contact_sheet.png", samples, plans)
+    _contact_sheet(out / "contact_sheet.png", samples, plans, twins if realism == "hard" else None)
     summary = dict(
-        preset=preset, seed=seed, image_px=pr.image_px, texture=pr.texture,
+        preset=preset, seed=seed, image_px=pr.image_px, texture=pr.texture, realism=realism,
+        bitrate_kbit_s=round(n_bytes * 8 * FPS / n_total / 1000, 1) if realism == "hard" else None,
         n_frames=n_total, render_s=round(render_s, 1), render_fps=round(n_total / render_s, 1),
         total_s=round(time.perf_counter() - t_start, 1), workers=workers,
         videos={p.video_id: dict(asdict(p), n_frames=trajs[p.video_id].n_frames,
@@ -285,7 +335,12 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
                                  intent={str(k): v for k, v in trajs[p.video_id].intent.items()})
                 for p in plans},
         phantoms={pid: dict(seed=scenes[pid]["seed"], calyces=ph.anatomy.calyx_table(),
+                            family=pr.anatomy.family, pelvis_type=ph.anatomy.pelvis_type,
                             hard_to_reach=[c.label for c in ph.anatomy.calyces if c.hard_to_reach],
+                            compound=[c.label for c in ph.anatomy.calyces if c.cup.compound],
+                            not_enterable=[c.label for c in ph.anatomy.calyces
+                                           if not enterable(c, pr.clearance_mm)],
+                            clearance_mm=pr.clearance_mm,
                             extent_mm=np.round(ph.anatomy.bbox()[1] - ph.anatomy.bbox()[0], 1).tolist())
                   for pid, ph in phantoms.items()},
     )
@@ -382,7 +437,9 @@ def _write_sheets(out: Path, plans: list[VideoPlan], phantoms: dict, trajs: dict
                 continue
             names = {c["label"]: c["name"] for c in phantoms[p.phantom_id].anatomy.calyx_table()}
             for label, how in sorted(trajs[p.video_id].intent.items()):
-                w.writerow([p.video_id, label, names[label], int(how == "visit"), how])
+                # a calyx too narrow to enter, looked into from its mouth, was explored as far
+                # as the scope allows: visited
+                w.writerow([p.video_id, label, names[label], int(how in ("visit", "look-in")), how])
 
 
 def _write_config(out: Path, results: Path) -> Path:
@@ -404,9 +461,17 @@ def _write_config(out: Path, results: Path) -> Path:
     return path
 
 
-def _contact_sheet(path: Path, samples: dict[str, list], plans: list[VideoPlan], per_row: int = 8):
-    """One row of evenly spaced sample frames per video, labelled with the video id."""
+def _contact_sheet(path: Path, samples: dict[str, list], plans: list[VideoPlan],
+                   twins: dict[str, list] | None = None, per_row: int = 8):
+    """One row of evenly spaced sample frames per video, labelled with the video id; with
+    ``twins`` (the same frames at the standard level, for a hard cohort) a row of those above
+    each video's row."""
     import cv2
+
+    def row_of(frames, idx, text):
+        row = np.hstack([cv2.resize(frames[i], (128, 128), interpolation=cv2.INTER_AREA) for i in idx])
+        cv2.putText(row, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        return row
 
     rows = []
     for p in plans:
@@ -414,8 +479,10 @@ def _contact_sheet(path: Path, samples: dict[str, list], plans: list[VideoPlan],
         if not frames:
             continue
         idx = np.linspace(0, len(frames) - 1, per_row).round().astype(int)
-        row = np.hstack([cv2.resize(frames[i], (128, 128), interpolation=cv2.INTER_AREA) for i in idx])
-        cv2.putText(row, p.video_id, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
-        rows.append(row)
+        if twins:
+            rows.append(row_of(twins[p.video_id], idx, f"{p.video_id} (standard)"))
+            rows.append(row_of(frames, idx, f"{p.video_id} (hard)"))
+        else:
+            rows.append(row_of(frames, idx, p.video_id))
     if rows:
         cv2.imwrite(str(path), np.vstack(rows))

@@ -18,6 +18,7 @@ import trimesh
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..camera import Camera, camera_center
+from .saline import Medium, Optics, compress, splat_medium
 from .texture import WallTexture
 
 AMBIENT = 0.06            # share of the mean irradiance that arrives by inter-reflection
@@ -41,6 +42,7 @@ class Frame:
     mask: np.ndarray         # (h, w) bool: pixels inside the field stop
     depth: np.ndarray        # (k,) float32 per field-stop pixel (row-major), inf: no hit
     hits: np.ndarray         # (k, 3) float32 per field-stop pixel, NaN: no hit
+    n_bytes: int = 0         # the compressed frame's size (hard realism), bytes
 
     @property
     def depth_mm(self) -> np.ndarray:
@@ -67,9 +69,13 @@ class Scene:
     stones : trimesh.Trimesh or None
         Stones (absent from the CT), world mm.
     texture : WallTexture
+    optics : Optics or None
+        The hard realism level's wet-wall highlights and turbid saline (None: standard).
     """
 
-    def __init__(self, wall: trimesh.Trimesh, stones: trimesh.Trimesh | None, texture: WallTexture):
+    def __init__(self, wall: trimesh.Trimesh, stones: trimesh.Trimesh | None, texture: WallTexture,
+                 optics: Optics | None = None):
+        self.optics = optics
         parts = [wall] + ([stones] if stones is not None and len(stones.faces) else [])
         self.mesh = trimesh.util.concatenate(parts) if len(parts) > 1 else wall.copy()
         self.n_wall_faces = len(wall.faces)
@@ -143,6 +149,9 @@ class Scene:
         cos_i = np.abs(np.einsum("ij,ij->i", n, d))
         footprint = dist / (camera.fx * np.maximum(cos_i, 0.25))
         albedo = self.texture.albedo(hit, n, footprint)
+        if self.optics is not None:     # the wet wall's ripple shades, the texture stays put
+            n = self.optics.normals(hit, n)
+            cos_i = np.abs(np.einsum("ij,ij->i", n, d))
         stone = tri >= self.n_wall_faces
         if stone.any():
             albedo[stone] = STONE_RGB * (0.75 + 0.5 * albedo[stone] / self.texture.base_rgb)
@@ -151,9 +160,15 @@ class Scene:
         irradiance = beam / np.maximum(dist, 0.5) ** 2
         shade = albedo * (cos_i * irradiance)[:, None]
         shade += AMBIENT * albedo * float(np.median(irradiance))
-        spec = SPECULAR * cos_i ** SHININESS * irradiance
+        if self.optics is None:
+            spec = SPECULAR * cos_i ** SHININESS * irradiance
+        else:
+            spec = self.optics.specular_term(hit, n * np.sign(-np.einsum("ij,ij->i", n, d))[:, None],
+                                             R, origin, beam)
         spec[stone] *= 0.3                                        # stones are matte
         rgb[ray_idx] = shade + spec[:, None]
+        if self.optics is not None:
+            rgb[ray_idx] = self.optics.attenuate(rgb[ray_idx], dist, beam)
         depth[ray_idx] = dist
         hits[ray_idx] = hit
         return rgb, depth, hits
@@ -213,12 +228,16 @@ def _flow_blur(camera: Camera, mask: np.ndarray, pix: tuple, rgb: np.ndarray, hi
 
 def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
                  rng: np.random.Generator, prev_pose: tuple | None = None, shutter: float = 0.25,
-                 noise: float = 1.0) -> Frame:
+                 noise: float = 1.0, realism: str = "standard", medium: Medium | None = None,
+                 frame_index: int = 0) -> Frame:
     """Render one video frame at pose (R, t) (cam_from_world, mm).
 
     ``prev_pose`` (R, t) is the previous frame's pose; the exposure covers the last ``shutter``
     fraction of the frame interval, integrated with as many sub-frames as the image motion needs
     (about one per pixel of blur, at most ``MAX_SUBFRAMES``; see :func:`_flow_blur`).
+    ``realism="hard"`` (:mod:`calyxcheck.synth.saline`) draws ``medium``'s particles and
+    bubbles as they are at ``frame_index``, uses a noisier sensor and compresses the frame;
+    the highlights and turbidity come with the scene's ``optics``.
     """
     rgb, depth, hits = scene.radiance(camera, R, t)
     mask, _ = scene._camera_rays(camera)
@@ -230,6 +249,14 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
         n_sub = int(np.clip(np.ceil(blur / 1.0), 1, MAX_SUBFRAMES))
         if n_sub > 1:
             rgb = _flow_blur(camera, mask, pix, rgb, hits, R0, t0, n_sub)
+    hard = realism == "hard"
+    if hard and medium is not None:
+        full = np.zeros((camera.height, camera.width, 3), np.float32)
+        full.reshape(-1, 3)[pix[0]] = rgb
+        depth_img = np.full(mask.shape, np.inf, np.float32)
+        depth_img.reshape(-1)[pix[0]] = depth
+        splat_medium(full, depth_img, medium, frame_index, camera, R, t, mask)
+        rgb = full.reshape(-1, 3)[pix[0]]
     lum = rgb @ np.array([0.3, 0.59, 0.11], np.float32)
     gain = 0.8 / max(float(np.percentile(lum, 90)), 1e-6)
     img = rgb * gain
@@ -238,9 +265,15 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     r2 = ((xx - camera.cx) ** 2 + (yy - camera.cy) ** 2) / max(camera.mask_radius, 1.0) ** 2
     img *= (1.0 - 0.35 * r2)[:, None]
     if noise > 0:
-        sigma = noise * np.sqrt(0.0015 * np.clip(img, 0, None) + 0.004 ** 2)
+        shot, read = (0.0015 * 2.5 ** 2, 0.016) if hard else (0.0015, 0.004)
+        sigma = noise * np.sqrt(shot * np.clip(img, 0, None) + read ** 2)
         img = img + sigma * rng.standard_normal(img.shape).astype(np.float32)
+        if hard:    # a share of it common to the channels (luma), as a Bayer sensor's is
+            img = img + 0.5 * sigma * rng.standard_normal((len(img), 1)).astype(np.float32)
     img = np.clip(img, 0.0, 1.0) ** (1 / 2.2)
     out = np.zeros((camera.height, camera.width, 3), np.uint8)
     out.reshape(-1, 3)[pix[0]] = np.round(img[:, ::-1] * 255).astype(np.uint8)  # RGB -> BGR
-    return Frame(out, n_sub, mask, depth, hits)
+    n_bytes = 0
+    if hard:
+        out, n_bytes = compress(out)
+    return Frame(out, n_sub, mask, depth, hits, n_bytes)
