@@ -15,10 +15,21 @@ from pathlib import Path
 def _synth(args: argparse.Namespace) -> int:
     from .synth.cohort import synthesize
 
+    anatomies = None
+    if args.anatomy:
+        from .synth.external import AnatomySource
+
+        calyces = args.calyces or []
+        if len(calyces) > len(args.anatomy):
+            raise SystemExit(f"calyxcheck synth: {len(calyces)} --calyces for "
+                             f"{len(args.anatomy)} --anatomy")
+        calyces = calyces + [None] * (len(args.anatomy) - len(calyces))
+        anatomies = [AnatomySource(Path(a), c, args.space) for a, c in zip(args.anatomy, calyces)]
     cfg = synthesize(args.out, preset=args.preset, seed=args.seed, results=args.results,
                      workers=args.workers, max_frames=args.max_frames, texture=args.texture,
                      phantoms=args.phantoms, trainees=args.trainees, image_px=args.image_px,
-                     realism=args.realism)
+                     realism=args.realism, anatomies=anatomies,
+                     scope_radius_mm=args.scope_radius)
     print(f"cohort ready: snakemake --cores 2 --configfile {cfg}")
     return 0
 
@@ -158,6 +169,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tiny: CI; demo: make demo; varied: the demo's size in varied anatomies "
                         "(7-13 calyces, Sampaio's pelvis types, compound calyces); paper: the "
                         "paper's experiment in varied anatomies")
+    s.add_argument("--anatomy", action="append", metavar="PATH",
+                   help="a phantom inside this anatomy (label volume: .nii[.gz], .nrrd, .seg.nrrd; "
+                        "or a closed surface mesh: .stl, .ply, .obj) instead of a generated one; "
+                        "repeat for several phantoms")
+    s.add_argument("--calyces", action="append", metavar="TSV|auto",
+                   help="calyx labels of the matching --anatomy: its calyx table (label, name), "
+                        "or auto (centreline-tree labels; the default for a one-label volume or "
+                        "a mesh)")
+    s.add_argument("--space", choices=["LPS", "RAS"], default=None,
+                   help="frame of a surface mesh's coordinates (default LPS, as 3D Slicer "
+                        "exports)")
+    s.add_argument("--scope-radius", type=float, default=None, metavar="MM",
+                   help="the scope tip's radius: cameras keep it from the wall, and a calyx "
+                        "narrower than it is looked into, not entered (default 1.5 for varied "
+                        "and --anatomy phantoms)")
     s.add_argument("--realism", choices=["standard", "hard"], default="standard",
                    help="hard: wet-wall highlights, turbid saline, particles and bubbles, a "
                         "noisier sensor and a tower recorder's compression")

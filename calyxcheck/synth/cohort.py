@@ -174,7 +174,8 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
                workers: int | None = None, max_frames: int | None = None,
                texture: str | None = None, phantoms: int | None = None,
                trainees: int | None = None, image_px: int | None = None,
-               realism: str = "standard") -> Path:
+               realism: str = "standard", anatomies: list | None = None,
+               scope_radius_mm: float | None = None) -> Path:
     """Generate a whole cohort into ``out`` and return the path of its ``config.yaml``.
 
     Parameters
@@ -190,6 +191,12 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
         guides, turbid saline, floating particles and bubbles, a noisier sensor and a tower
         recorder's compression (:mod:`calyxcheck.synth.saline`); the contact sheet then shows
         each sample at both levels.
+    anatomies : :class:`calyxcheck.synth.external.AnatomySource` list: one phantom inside each
+        (a lab's label volume or surface mesh) instead of the preset's generated anatomies;
+        the preset still sets the videos, their speed and size.
+    scope_radius_mm : the scope tip's radius, which every camera keeps from the wall and
+        which decides which calyces can be entered (default: SCOPE_RADIUS_MM, 1.5 mm, for
+        varied and external anatomies; the classic presets keep the camera 0.6 mm clear).
     phantoms, trainees : override the preset's counts (e.g. one ``paper`` phantom with no
         trainees for the stage-1 benchmark). The first phantoms and their reference and
         expert videos are the same as in the whole preset's cohort of that seed.
@@ -214,6 +221,11 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
         if not 128 <= int(image_px) <= 1080:
             raise ValueError(f"image_px must be 128-1080, not {image_px}")
         pr = replace(pr, image_px=int(image_px))
+    if anatomies:
+        if phantoms is not None and int(phantoms) != len(anatomies):
+            raise ValueError(f"{len(anatomies)} anatomies make {len(anatomies)} phantoms, not "
+                             f"{phantoms}")
+        phantoms = len(anatomies)
     if phantoms is not None or trainees is not None:
         n_p = pr.n_phantoms if phantoms is None else int(phantoms)
         n_t = pr.n_trainees if trainees is None else int(trainees)
@@ -232,7 +244,12 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     # phantoms: anatomy, CT, meshes
     phantoms: dict[str, Phantom] = {}
     for i, pid in enumerate(phantom_ids):
-        ph = build_phantom(seed * 1000 + i, pr.anatomy)
+        if anatomies:
+            from .external import external_phantom
+
+            ph = external_phantom(anatomies[i], seed * 1000 + i)
+        else:
+            ph = build_phantom(seed * 1000 + i, pr.anatomy)
         phantoms[pid] = ph
         _write_ct(out, pid, ph)
         ph.wall.export(out / "ground_truth" / "meshes" / f"{pid}_wall.ply")
@@ -247,7 +264,12 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     (out / "ground_truth" / "intrinsics").mkdir(exist_ok=True)
     camera.save(out / "ground_truth" / "intrinsics" / f"{SCOPE_ID}.json")
 
-    # trajectories
+    # trajectories: a lab's own anatomy is explored with a real scope's clearance
+    clearance = SCOPE_RADIUS_MM if anatomies else pr.clearance_mm
+    if scope_radius_mm is not None:
+        if not 0.5 <= float(scope_radius_mm) <= 3.0:
+            raise ValueError(f"scope_radius_mm must be 0.5-3 mm, not {scope_radius_mm}")
+        clearance = float(scope_radius_mm)
     plans = plan_videos(pr, phantom_ids, rng)
     trajs: dict[str, Trajectory] = {}
     for plan in plans:
@@ -256,7 +278,7 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
         intents = trainee_intents(ph.anatomy, vrng) if plan.style == "trainee" else None
         speed = pr.reference_speed if plan.style == "reference" else pr.query_speed
         tr = generate_trajectory(ph, plan.style, vrng, intents, plan.erratic, speed_scale=speed,
-                                 clearance_mm=pr.clearance_mm)
+                                 clearance_mm=clearance)
         if max_frames is not None and tr.n_frames > max_frames:
             tr = _truncate(tr, max_frames)
         trajs[plan.video_id] = tr
@@ -335,14 +357,16 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
                                  intent={str(k): v for k, v in trajs[p.video_id].intent.items()})
                 for p in plans},
         phantoms={pid: dict(seed=scenes[pid]["seed"], calyces=ph.anatomy.calyx_table(),
-                            family=pr.anatomy.family, pelvis_type=ph.anatomy.pelvis_type,
+                            family="external" if anatomies else pr.anatomy.family,
+                            source=str(anatomies[i].path) if anatomies else None,
+                            pelvis_type=ph.anatomy.pelvis_type,
                             hard_to_reach=[c.label for c in ph.anatomy.calyces if c.hard_to_reach],
                             compound=[c.label for c in ph.anatomy.calyces if c.cup.compound],
                             not_enterable=[c.label for c in ph.anatomy.calyces
-                                           if not enterable(c, pr.clearance_mm)],
-                            clearance_mm=pr.clearance_mm,
+                                           if not enterable(c, clearance, ph.anatomy)],
+                            clearance_mm=clearance,
                             extent_mm=np.round(ph.anatomy.bbox()[1] - ph.anatomy.bbox()[0], 1).tolist())
-                  for pid, ph in phantoms.items()},
+                  for i, (pid, ph) in enumerate(phantoms.items())},
     )
     (out / "ground_truth" / "cohort.json").write_text(json.dumps(summary, indent=2))
     log.info("cohort written to %s in %.0f s (render %.0f s, %.1f frames/s)", out, summary["total_s"],

@@ -36,6 +36,14 @@ class Phantom:
         """The label volume in the storage order that matches :meth:`nifti_affine`."""
         return np.ascontiguousarray(self.labels[::-1, ::-1, :])
 
+    def clearance(self, p: np.ndarray) -> np.ndarray:
+        """(n, 3) -> (n,) distance to the nearest wall or stone, mm (negative: inside either)."""
+        p = np.atleast_2d(p)
+        out = -self.anatomy.sdf(p)
+        for c in self.stone_spheres:
+            out = np.minimum(out, np.linalg.norm(p - c[:3], axis=1) - c[3])
+        return out
+
     def inside(self, p: np.ndarray, margin_mm: float = 0.0) -> np.ndarray:
         """(n, 3) -> (n,) bool: inside the lumen by at least ``margin_mm`` and clear of stones."""
         p = np.atleast_2d(p)

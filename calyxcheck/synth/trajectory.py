@@ -187,9 +187,8 @@ def generate_trajectory(phantom: Phantom, style: str, rng: np.random.Generator,
     path.move_to(pel_c, up, st.speed_mm, st.turn_deg)
 
     traj = _resample(path, st, rng, erratic_stretches, style)
-    traj.intent = {lab: ("look-in" if how == "visit" and not enterable(anat.branches[_index(anat, lab)],
-                                                                      clearance_mm) else how)
-                   for lab, how in intents.items()}
+    traj.intent = {lab: ("look-in" if how == "visit" and not enterable(
+        anat.branches[_index(anat, lab)], clearance_mm, anat) else how) for lab, how in intents.items()}
     _keep_inside(traj, phantom, clearance_mm, strict=clearance_mm > CAMERA_MARGIN_MM)
     traj.in_calyx = calyx_of_points(anat, traj.position_mm)
     return traj
@@ -199,10 +198,20 @@ def _index(anat: Anatomy, label: int) -> int:
     return next(i for i, b in enumerate(anat.branches) if b.kind == "minor" and b.label == label)
 
 
-def enterable(cal: Branch, clearance_mm: float) -> bool:
-    """Whether a scope tip that must keep ``clearance_mm`` to the wall fits through a calyx's
-    infundibulum (its narrowest radius, with 0.3 mm to spare)."""
-    return float(cal.radius.min()) >= clearance_mm + 0.3
+def passable(branch: Branch, clearance_mm: float) -> bool:
+    """Whether a scope tip that must keep ``clearance_mm`` to the wall fits through a branch
+    (its narrowest lumen radius, with 0.3 mm to spare)."""
+    return float(branch.radius.min()) >= clearance_mm + 0.3
+
+
+def enterable(cal: Branch, clearance_mm: float, anat: Anatomy | None = None) -> bool:
+    """Whether the scope fits through a calyx's infundibulum and, given ``anat``, through every
+    major branch on the way to it from the pelvis."""
+    ok = passable(cal, clearance_mm)
+    while anat is not None and ok and cal.parent not in (None, 0):
+        cal = anat.branches[cal.parent]
+        ok = passable(cal, clearance_mm)
+    return ok
 
 
 def _explore(path: _Path, anat: Anatomy, node: int, intents: dict[int, str], st: Style, rng,
@@ -220,6 +229,9 @@ def _explore(path: _Path, anat: Anatomy, node: int, intents: dict[int, str], st:
         major = anat.branches[mi]
         order = _shuffled_minors(anat, mi, rng)
         if all(intents[c.label] == "skip" for c in _calyces_below(anat, mi)):
+            continue
+        if not passable(major, clearance_mm):     # too narrow for the scope: look in only
+            _look_in(path, anat.branches[node], major, st, rng, clearance_mm)
             continue
         path.move_to(major.centerline[0], _distal_tangents(major.centerline)[0], st.speed_mm, st.turn_deg)
         path.follow(major.centerline, False, st.speed_mm, st.turn_deg)
@@ -361,11 +373,12 @@ def _keep_inside(traj: Trajectory, phantom: Phantom, margin_mm: float = CAMERA_M
 
     The correction moves the camera along the negative viewing direction, as a scope tip that
     touches the wall springs back; frames are fixed one by one until all are inside. With
-    ``strict`` (a scope of radius ``margin_mm``), centres still closer than ``margin_mm`` to
-    the wall are then pushed along the wall's normal until the whole tip is clear of it.
-    Raises RuntimeError when a camera stays outside the lumen (or, strict, too close).
+    ``strict`` (a scope of radius ``margin_mm``), centres closer than ``margin_mm`` to the wall
+    are instead pushed along the wall's normal until the whole tip is clear of it (the least
+    correction: pulling back along the view would take the tip out of a flat calyx it can
+    sweep). Raises RuntimeError when a camera stays outside the lumen (or, strict, too close).
     """
-    for _ in range(20):
+    for _ in range(0 if strict else 20):
         bad = ~phantom.inside(traj.position_mm, margin_mm)
         if not bad.any():
             return
@@ -373,17 +386,18 @@ def _keep_inside(traj: Trajectory, phantom: Phantom, margin_mm: float = CAMERA_M
         traj.position_mm[bad] -= 0.3 * look
         traj.t[bad] = -np.einsum("nij,nj->ni", traj.R[bad], traj.position_mm[bad])
     if strict:
-        for _ in range(20):
+        for _ in range(60):
             bad = ~phantom.inside(traj.position_mm, margin_mm)
             if not bad.any():
                 return
             p = traj.position_mm[bad]
-            d = phantom.anatomy.sdf(p)
+            c = phantom.clearance(p)           # to the wall or a stone, whichever is nearer
             h = 0.05
-            grad = np.stack([(phantom.anatomy.sdf(p + h * e) - phantom.anatomy.sdf(p - h * e)) / (2 * h)
+            grad = np.stack([(phantom.clearance(p + h * e) - phantom.clearance(p - h * e)) / (2 * h)
                              for e in np.eye(3)], axis=1)
             grad /= np.linalg.norm(grad, axis=1, keepdims=True) + 1e-12
-            traj.position_mm[bad] = p - grad * (d + margin_mm + 0.05)[:, None]
+            # half steps: a full one overshoots the medial ridge of a narrow lumen and swings
+            traj.position_mm[bad] = p + grad * (0.5 * (margin_mm + 0.05 - c))[:, None]
             traj.t[bad] = -np.einsum("nij,nj->ni", traj.R[bad], traj.position_mm[bad])
         bad = ~phantom.inside(traj.position_mm, margin_mm * 0.95)
         if bad.any():
@@ -404,7 +418,7 @@ def calyx_of_points(anat: Anatomy, pts: np.ndarray) -> np.ndarray:
 
 def trainee_intents(anat: Anatomy, rng: np.random.Generator, p_glance: float = 0.25) -> dict[int, str]:
     """Skip 0–2 calyces, glance into some of the rest, visit the others (at least two)."""
-    labels = [c.label for c in anat.calyces]
+    labels = list(dict.fromkeys(c.label for c in anat.calyces))   # one per calyx label
     n = len(labels)
     intents = {lab: "visit" for lab in labels}
     order = rng.permutation(labels)
