@@ -39,8 +39,8 @@ class Optics:
     """Per-phantom shading of the hard level (all lengths mm).
 
     ``light_offsets`` (k, 3) are the light guides' positions in camera coordinates;
-    ``specular`` and ``shininess`` the wet wall's Blinn-Phong lobe; ``ripple_freq`` (3, 3)
-    and ``ripple_amp`` perturb the normals; ``sigma_per_mm`` is the saline's attenuation and
+    ``specular`` and ``shininess`` the wet wall's Blinn-Phong lobe; ``ripple_freq`` (3, 6)
+    (rad/mm, two sets of three waves) and ``ripple_amp`` perturb the normals; ``sigma_per_mm`` is the saline's attenuation and
     ``backscatter`` the share of it scattered back into the lens.
     """
 
@@ -58,13 +58,14 @@ class Optics:
         ang = rng.uniform(0, np.pi)
         off = 1.2 * np.array([[np.cos(ang), np.sin(ang), 0.0], [-np.cos(ang), -np.sin(ang), 0.0]])
         return cls(off, specular=rng.uniform(2.5, 4.0), shininess=rng.uniform(150, 300),
-                   ripple_freq=rng.normal(0, 2.5, (3, 3)), ripple_amp=rng.uniform(0.05, 0.1),
-                   sigma_per_mm=rng.uniform(0.008, 0.02), backscatter=rng.uniform(0.05, 0.15))
+                   ripple_freq=rng.normal(0, 2.5, (3, 6)), ripple_amp=rng.uniform(0.03, 0.06),
+                   sigma_per_mm=rng.uniform(0.008, 0.02), backscatter=rng.uniform(0.03, 0.08))
 
     def normals(self, hit: np.ndarray, n: np.ndarray) -> np.ndarray:
         """(m, 3) hit points and unit normals -> (m, 3) unit normals with the wet ripple."""
-        phase = hit @ self.ripple_freq
-        n2 = n + self.ripple_amp * np.sin(phase + np.array([0.0, 2.1, 4.2]))
+        phase = hit @ self.ripple_freq          # two incommensurate wave sets: no stripes
+        n2 = n + self.ripple_amp * (np.sin(phase[:, :3] + np.array([0.0, 2.1, 4.2]))
+                                    + np.sin(phase[:, 3:] + np.array([1.3, 3.7, 5.1])))
         return n2 / (np.linalg.norm(n2, axis=1, keepdims=True) + 1e-12)
 
     def specular_term(self, hit: np.ndarray, n: np.ndarray, R: np.ndarray, origin: np.ndarray,
@@ -126,7 +127,7 @@ class Medium:
         off = rng.normal(size=(k, 3))
         b0 = at + off / np.linalg.norm(off, axis=1, keepdims=True) * rng.uniform(1.0, 4.0, (k, 1))
         bv = rng.normal(0, 0.2, (k, 3)) + np.array([0.0, 0.0, 0.3])
-        return cls(p0, v, radius, albedo.astype(np.float32), b0, bv, rng.uniform(0.3, 1.0, k))
+        return cls(p0, v, radius, albedo.astype(np.float32), b0, bv, rng.uniform(0.2, 0.6, k))
 
     def at(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Particle (n, 3) and bubble (k, 3) positions at ``frame``, mm (drift plus a sway)."""
@@ -143,7 +144,8 @@ def splat_medium(img: np.ndarray, depth: np.ndarray, medium: Medium, frame: int,
     h, w = depth.shape
     for kind, (xyz, rad) in (("particle", (pts, medium.radius)), ("bubble", (bubbles, medium.b_radius))):
         cam = xyz @ R.T + t
-        front = (cam[:, 2] > 0.8) & (cam[:, 2] < 25.0)
+        # bubbles closer than 2.5 mm would be pushed aside by the tip's irrigation jet
+        front = (cam[:, 2] > (0.8 if kind == "particle" else 2.5)) & (cam[:, 2] < 25.0)
         if not front.any():
             continue
         idx = np.nonzero(front)[0]
@@ -182,11 +184,11 @@ def _bubble(img, u, v, r_px, light):
     yy, xx = np.mgrid[y0:y1, x0:x1]
     rho = np.hypot(xx - u, yy - v) / r_px
     rim = np.exp(-((rho - 0.92) / 0.09) ** 2)
-    glint = np.exp(-(np.hypot(xx - (u - 0.35 * r_px), yy - (v - 0.35 * r_px)) / max(0.15 * r_px, 0.7)) ** 2)
+    glint = np.exp(-(np.hypot(xx - (u - 0.35 * r_px), yy - (v - 0.35 * r_px)) / max(0.08 * r_px, 0.6)) ** 2)
     inside = (rho < 1.0)[..., None]
     patch = img[y0:y1, x0:x1]
-    patch = np.where(inside, patch * 0.85, patch)       # a little light lost through the film
-    img[y0:y1, x0:x1] = patch + ((0.6 * rim + 2.0 * glint) * light)[..., None].astype(np.float32)
+    patch = np.where(inside, patch * 0.92, patch)       # a little light lost through the film
+    img[y0:y1, x0:x1] = patch + ((0.15 * rim + 0.6 * glint) * light)[..., None].astype(np.float32)
 
 
 def compress(bgr: np.ndarray, quality: int = JPEG_QUALITY) -> tuple[np.ndarray, int]:
