@@ -89,7 +89,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True, help="folder for the cohorts and results")
     ap.add_argument("--seeds", default="0-9", help="e.g. 0-9 or 1,4,7")
-    ap.add_argument("--preset", default="demo", choices=["tiny", "demo", "paper"])
+    ap.add_argument("--preset", default="demo", choices=["tiny", "demo", "varied", "paper"])
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--phantoms", type=int, default=None,
                     help="phantoms per cohort (default: the preset's)")

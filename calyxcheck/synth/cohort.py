@@ -181,7 +181,7 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     Parameters
     ----------
     out : output folder (created).
-    preset : ``tiny`` | ``demo`` | ``paper``.
+    preset : ``tiny`` | ``demo`` | ``varied`` | ``paper`` (see PRESETS).
     seed : every random choice derives from it; same seed, same bytes.
     results : where the pipeline's outputs go (default ``out/results``).
     workers : render processes (default: all cores).
