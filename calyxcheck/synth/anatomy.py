@@ -279,20 +279,24 @@ def generate_anatomy(seed: int, params: AnatomyParams = AnatomyParams(), max_tri
     raise RuntimeError(f"no valid anatomy for seed {seed} after {max_tries} tries")
 
 
-def _try_generate(rng: np.random.Generator, prm: AnatomyParams, seed: int) -> Anatomy | None:
-    branches: list[Branch] = []
-    # renal pelvis: a wide, slightly tilted funnel at the origin
-    r_pelvis = rng.uniform(6.5, 8.0)
+def pelvis_and_ureter(rng: np.random.Generator, r_pelvis: float, reach_mm: float = 4.0) -> list[Branch]:
+    """[pelvis, ureter]: the renal pelvis, a slightly tilted funnel at the origin whose upper
+    end lies ``reach_mm`` from it (radius ``r_pelvis`` mm there, 0.8 of it at the lower end),
+    and the ureter, which leaves it inferomedially and runs down ~45 mm."""
     tilt = _rotate_towards(np.array([0.0, 0.0, 1.0]), rng.uniform(-15, 15), rng.uniform(0, 2 * np.pi))
-    pel = np.stack([-tilt * 4.0, tilt * 4.0])
-    branches.append(Branch("pelvis", "pelvis", PELVIS_LABEL, pel, np.array([r_pelvis * 0.8, r_pelvis])))
-    # ureter: leaves the pelvis inferomedially and runs down ~45 mm
+    pel = np.stack([-tilt * 4.0, tilt * reach_mm])
+    pelvis = Branch("pelvis", "pelvis", PELVIS_LABEL, pel, np.array([r_pelvis * 0.8, r_pelvis]))
     start = np.array([-2.0, 0.0, -r_pelvis * 0.6])
     end = start + np.array([rng.uniform(-14, -6), rng.uniform(-4, 4), -rng.uniform(38, 48)])
     mid = 0.5 * (start + end) + rng.normal(0, 3.0, 3) * np.array([1, 1, 0])
     ureter = bezier(np.stack([end, mid, start, np.zeros(3)]))
-    branches.append(Branch("ureter", "ureter", PELVIS_LABEL, ureter,
-                           np.linspace(2.4, 3.5, len(ureter)), parent=0))
+    return [pelvis, Branch("ureter", "ureter", PELVIS_LABEL, ureter,
+                           np.linspace(2.4, 3.5, len(ureter)), parent=0)]
+
+
+def _try_generate(rng: np.random.Generator, prm: AnatomyParams, seed: int) -> Anatomy | None:
+    r_pelvis = rng.uniform(6.5, 8.0)
+    branches = pelvis_and_ureter(rng, r_pelvis)
 
     n_major = int(rng.integers(prm.n_major[0], prm.n_major[1] + 1))
     n_minor = int(rng.integers(prm.n_minor[0], prm.n_minor[1] + 1))

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from .anatomy import (PELVIS_LABEL, Anatomy, AnatomyParams, Branch, Cup, Lobe, _rotate_towards,
-                      _unit, bezier, clearances)
+                      _unit, bezier, clearances, pelvis_and_ureter)
 
 #: Sampaio's pelvis types and their frequencies among 140 casts (they sum to 1).
 SAMPAIO_TYPES = {"A1": 0.45, "A2": 0.17, "B1": 0.22, "B2": 0.16}
@@ -73,18 +73,8 @@ def _attempt(rng: np.random.Generator, prm: AnatomyParams, seed: int, ptype: str
              n_minor: int) -> Anatomy | None:
     """One layout of a ``ptype`` system with ``n_minor`` calyces; None when a calyx found no
     room."""
-    branches: list[Branch] = []
     r_pelvis = rng.uniform(*PELVIS_RADIUS_MM)
-    tilt = _rotate_towards(np.array([0.0, 0.0, 1.0]), rng.uniform(-15, 15), rng.uniform(0, 2 * np.pi))
-    pel = np.stack([-tilt * 4.0, tilt * (3.0 + 0.2 * r_pelvis)])
-    branches.append(Branch("pelvis", "pelvis", PELVIS_LABEL, pel,
-                           np.array([r_pelvis * 0.8, r_pelvis])))
-    start = np.array([-2.0, 0.0, -r_pelvis * 0.6])
-    end = start + np.array([rng.uniform(-14, -6), rng.uniform(-4, 4), -rng.uniform(38, 48)])
-    mid = 0.5 * (start + end) + rng.normal(0, 3.0, 3) * np.array([1, 1, 0])
-    ureter = bezier(np.stack([end, mid, start, np.zeros(3)]))
-    branches.append(Branch("ureter", "ureter", PELVIS_LABEL, ureter,
-                           np.linspace(2.4, 3.5, len(ureter)), parent=0))
+    branches = pelvis_and_ureter(rng, r_pelvis, reach_mm=3.0 + 0.2 * r_pelvis)
 
     poles = ["upper", "middle", "lower"] if ptype == "B1" else ["upper", "lower"]
     n_mid = {"A1": int(rng.integers(1, 4)), "A2": 2, "B1": 0, "B2": int(rng.integers(1, 4))}[ptype]
