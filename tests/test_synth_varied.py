@@ -171,7 +171,7 @@ def test_hard_realism_is_noisier_compressed_and_has_particles(scenes):
 
 
 @pytest.mark.slow
-def test_a_varied_hard_cohort_writes_look_ins_as_visited_and_both_levels(tmp_path):
+def test_a_varied_hard_cohort_annotates_look_ins_by_what_they_showed_and_both_levels(tmp_path):
     from calyxcheck.synth.cohort import synthesize
 
     synthesize(tmp_path, preset="varied", seed=4, max_frames=24, workers=2, phantoms=1,
@@ -182,10 +182,16 @@ def test_a_varied_hard_cohort_writes_look_ins_as_visited_and_both_levels(tmp_pat
     assert meta["realism"] == "hard" and 300 < meta["bitrate_kbit_s"] < 3000
     with open(tmp_path / "annotations.tsv", newline="") as fh:
         rows = list(csv.DictReader(fh, delimiter="\t"))
+    with open(tmp_path / "ground_truth" / "seen_fraction.tsv", newline="") as fh:
+        seen = {(r["video_id"], r["calyx_label"]): float(r["seen_fraction"])
+                for r in csv.DictReader(fh, delimiter="\t")}
+    assert len(seen) == 4 * len(ph["calyces"]) and all(0 <= v <= 1 for v in seen.values())
     for r in rows:
         if int(r["calyx_label"]) in ph["not_enterable"] and r["intent"] != "glance" \
                 and r["intent"] != "skip":
-            assert r["intent"] == "look-in" and r["visited"] == "1"
+            # looked into: visited when the look showed half of the calyx's wall
+            assert r["intent"] == "look-in"
+            assert r["visited"] == str(int(seen[(r["video_id"], r["calyx_label"])] >= 0.5))
         else:
             assert r["intent"] in ("visit", "glance", "skip")
             assert r["visited"] == str(int(r["intent"] == "visit"))

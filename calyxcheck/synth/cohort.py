@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 
 SCOPE_ID = "scope-A"
 CHUNK_FRAMES = 60
+SEEN_MM = 30.0          # a wall triangle hit by a pixel's ray within this distance was in view
+LOOK_IN_SEEN = 0.5      # a look-in is annotated visited when it showed this share of the calyx
 
 
 @dataclass(frozen=True)
@@ -116,8 +118,9 @@ def _render_chunk(job):
     """Render frames [f0, f1) of one video.
 
     Returns frames uint8 (k, h, w, 3), n_subframes (k,), compressed bytes per frame (k,; 0 at
-    the standard level) and, at the hard level, the chunk's middle frame rendered at the
-    standard level for the contact sheet (else None)."""
+    the standard level), at the hard level the chunk's middle frame rendered at the standard
+    level for the contact sheet (else None), and which wall triangles any frame showed within
+    SEEN_MM (n_wall_faces,) bool."""
     import copy
 
     from .render import render_frame
@@ -126,6 +129,7 @@ def _render_chunk(job):
     scene, cam, realism = _scene(phantom_id), _WORKER["camera"], _WORKER["realism"]
     medium = _WORKER["media"].get(video_seed)
     out, subs, sizes = [], [], []
+    seen = np.zeros(scene.n_wall_faces, bool)
     for i in range(1, len(t)):   # row 0 is the previous frame's pose (or a copy for frame 0)
         rng = np.random.default_rng([video_seed, f0 + i - 1])
         prev = (R[i - 1], t[i - 1]) if f0 + i - 1 > 0 else None
@@ -135,6 +139,8 @@ def _render_chunk(job):
         out.append(fr.image)
         subs.append(fr.n_subframes)
         sizes.append(fr.n_bytes)
+        f = fr.faces[(fr.faces >= 0) & (fr.depth <= SEEN_MM)]
+        seen[f[f < scene.n_wall_faces]] = True
     twin = None
     if realism == "hard":
         i = (len(t) - 1) // 2 + 1          # the frame the contact sheet samples
@@ -143,7 +149,7 @@ def _render_chunk(job):
         twin = render_frame(plain, cam, R[i], t[i], np.random.default_rng([video_seed, f0 + i - 1]),
                             prev_pose=(R[i - 1], t[i - 1]) if f0 + i - 1 > 0 else None,
                             shutter=0.5 if erratic[i] else 0.25).image
-    return np.stack(out), np.array(subs), np.array(sizes), twin
+    return np.stack(out), np.array(subs), np.array(sizes), twin, seen
 
 
 # ---------------------------------------------------------------------- planning
@@ -310,6 +316,7 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
     done = 0
     n_bytes = 0
     twins: dict[str, list] = {p.video_id: [] for p in plans}
+    seen_faces: dict[str, np.ndarray] = {}
     media = {}
     if realism == "hard":
         from .saline import Medium
@@ -318,8 +325,10 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
                                      trajs[p.video_id].position_mm) for p in plans}
     with ProcessPoolExecutor(workers, initializer=_worker_init,
                              initargs=(scenes, camera, pr.texture, realism, media)) as pool:
-        for (frames, subs, sizes, twin), vid in zip(pool.map(_render_chunk, jobs, chunksize=1), owners):
+        for (frames, subs, sizes, twin, seen), vid in zip(pool.map(_render_chunk, jobs, chunksize=1),
+                                                          owners):
             n_bytes += int(sizes.sum())
+            seen_faces[vid] = seen if vid not in seen_faces else seen_faces[vid] | seen
             if twin is not None:
                 twins[vid].append(twin)
             if vid not in writers:
@@ -344,7 +353,9 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
         _write_gt_poses(out, plan.video_id, trajs[plan.video_id], subframes[plan.video_id])
         if plan.em:
             _write_em(out, plan.video_id, trajs[plan.video_id], em_rng)
-    _write_sheets(out, plans, phantoms, trajs)
+    seen = {p.video_id: seen_fractions(phantoms[p.phantom_id], seen_faces[p.video_id]) for p in plans}
+    _write_seen(out, plans, seen)
+    _write_sheets(out, plans, phantoms, trajs, seen)
     cfg = _write_config(out, results)
     _contact_sheet(out / "contact_sheet.png", samples, plans, twins if realism == "hard" else None)
     summary = dict(
@@ -438,7 +449,32 @@ def _write_em(out: Path, vid: str, tr: Trajectory, rng: np.random.Generator):
                     "noise": {"position_mm_rms": 0.5, "rotation_deg_rms": 1.0}}, indent=2))
 
 
-def _write_sheets(out: Path, plans: list[VideoPlan], phantoms: dict, trajs: dict):
+def seen_fractions(ph: Phantom, seen: np.ndarray) -> dict[int, float]:
+    """Calyx label -> the share of its wall's area that a video showed (within SEEN_MM), from
+    the triangles its frames hit (``seen`` (n_wall_faces,) bool). A triangle belongs to the
+    calyx whose lumen lies 0.3 mm inside it."""
+    wall = ph.wall
+    inner = wall.triangles_center - 0.3 * wall.face_normals      # normals point out of the lumen
+    _, lab = ph.anatomy.sdf_and_labels(inner)
+    area = wall.area_faces
+    out = {}
+    for row in ph.anatomy.calyx_table():
+        own = lab == row["label"]
+        out[row["label"]] = float(area[own & seen].sum() / max(area[own].sum(), 1e-9))
+    return out
+
+
+def _write_seen(out: Path, plans: list[VideoPlan], seen: dict[str, dict[int, float]]):
+    with open(out / "ground_truth" / "seen_fraction.tsv", "w", newline="") as fh:
+        w = csv.writer(fh, delimiter="\t")
+        w.writerow(["video_id", "calyx_label", "seen_fraction"])
+        for p in plans:
+            for label, frac in sorted(seen[p.video_id].items()):
+                w.writerow([p.video_id, label, f"{frac:.4f}"])
+
+
+def _write_sheets(out: Path, plans: list[VideoPlan], phantoms: dict, trajs: dict,
+                  seen: dict[str, dict[int, float]]):
     cols = ["video_id", "phantom_id", "role", "operator_id", "speed", "guidance", "session_date",
             "scope_id", "path", "em_path"]
     with open(out / "videos.tsv", "w", newline="") as fh:
@@ -462,8 +498,10 @@ def _write_sheets(out: Path, plans: list[VideoPlan], phantoms: dict, trajs: dict
             names = {c["label"]: c["name"] for c in phantoms[p.phantom_id].anatomy.calyx_table()}
             for label, how in sorted(trajs[p.video_id].intent.items()):
                 # a calyx too narrow to enter, looked into from its mouth, was explored as far
-                # as the scope allows: visited
-                w.writerow([p.video_id, label, names[label], int(how in ("visit", "look-in")), how])
+                # as the scope allows: visited when that showed at least LOOK_IN_SEEN of its
+                # wall, as a reviewer would have seen it; a narrow passage that hides it, no
+                visited = how == "visit" or (how == "look-in" and seen[p.video_id][label] >= LOOK_IN_SEEN)
+                w.writerow([p.video_id, label, names[label], int(visited), how])
 
 
 def _write_config(out: Path, results: Path) -> Path:

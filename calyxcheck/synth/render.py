@@ -43,6 +43,7 @@ class Frame:
     depth: np.ndarray        # (k,) float32 per field-stop pixel (row-major), inf: no hit
     hits: np.ndarray         # (k, 3) float32 per field-stop pixel, NaN: no hit
     n_bytes: int = 0         # the compressed frame's size (hard realism), bytes
+    faces: np.ndarray | None = None   # (k,) triangle per field-stop pixel, -1: none
 
     @property
     def depth_mm(self) -> np.ndarray:
@@ -132,15 +133,17 @@ class Scene:
         return ray_idx, res["primID"][ray_idx].astype(np.int64), bary, res["tfar"][ray_idx], dirs
 
     def radiance(self, camera: Camera, R: np.ndarray, t: np.ndarray):
-        """Linear RGB radiance of the masked pixels (k, 3), depth (k,), hit points (k, 3)."""
+        """Linear RGB radiance of the masked pixels (k, 3), depth (k,), hit points (k, 3) and
+        the triangle each pixel sees (k,; -1: none; ids >= ``n_wall_faces`` are stones)."""
         ray_idx, tri, bary, dist, dirs = self.cast(camera, R, t)
         k = len(dirs)
         origin = camera_center(R, t)
         rgb = np.zeros((k, 3), np.float32)
         depth = np.full(k, np.inf, np.float32)
         hits = np.full((k, 3), np.nan, np.float32)
+        faces = np.full(k, -1, np.int64)
         if len(tri) == 0:
-            return rgb, depth, hits
+            return rgb, depth, hits, faces
         d = dirs[ray_idx]
         hit = origin + d * dist[:, None]
         vn = self.vertex_normals[self.faces[tri]]                # (m, 3, 3)
@@ -171,7 +174,8 @@ class Scene:
             rgb[ray_idx] = self.optics.attenuate(rgb[ray_idx], dist, beam)
         depth[ray_idx] = dist
         hits[ray_idx] = hit
-        return rgb, depth, hits
+        faces[ray_idx] = tri
+        return rgb, depth, hits, faces
 
 
 def interpolate_pose(R0, t0, R1, t1, a: float):
@@ -239,7 +243,7 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     bubbles as they are at ``frame_index``, uses a noisier sensor and compresses the frame;
     the highlights and turbidity come with the scene's ``optics``.
     """
-    rgb, depth, hits = scene.radiance(camera, R, t)
+    rgb, depth, hits, faces = scene.radiance(camera, R, t)
     mask, _ = scene._camera_rays(camera)
     pix = scene._field_pixels(camera)
     n_sub = 1
@@ -276,4 +280,4 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     n_bytes = 0
     if hard:
         out, n_bytes = compress(out)
-    return Frame(out, n_sub, mask, depth, hits, n_bytes)
+    return Frame(out, n_sub, mask, depth, hits, n_bytes, faces)
