@@ -14,7 +14,10 @@ Three styles:
   has erratic, blurred stretches.
 
 Every calyx gets an *intent* (``visit`` | ``glance`` | ``skip``); the expert annotation derived
-from it marks glances and skips as missed, as the paper's annotators did.
+from it marks glances and skips as missed, as the paper's annotators did. With a scope's
+clearance (``clearance_mm``), a visit to a calyx that the scope cannot reach (its infundibulum,
+or a branch on the way, is too narrow) becomes ``look-in``: the tip stops at the narrow mouth
+and looks in.
 """
 
 from __future__ import annotations
@@ -164,9 +167,10 @@ def generate_trajectory(phantom: Phantom, style: str, rng: np.random.Generator,
     starts in the ureter, sweeps the pelvis, then works through the major calyces and their minor
     calyces in a random order, and ends back in the pelvis. ``speed_scale`` multiplies the style's
     speeds and rotation cap (the short presets explore faster to keep videos short).
-    ``clearance_mm``: how far the camera centre keeps from the wall; above CAMERA_MARGIN_MM it
-    is the scope's radius, and a calyx whose infundibulum is too narrow for it is looked into
-    from its mouth instead of entered (its intent becomes ``look-in``).
+    ``clearance_mm``: how far the camera centre keeps from the wall (and from stones); above
+    CAMERA_MARGIN_MM it is the scope's radius, and a calyx whose infundibulum, or a branch on
+    the way to it, is too narrow for it is looked into from its mouth instead of entered (its
+    intent becomes ``look-in``).
     """
     anat = phantom.anatomy
     base = STYLES[style]
