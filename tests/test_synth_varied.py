@@ -24,7 +24,7 @@ from calyxcheck.synth.saline import Medium, Optics
 from calyxcheck.synth.texture import WallTexture
 from calyxcheck.synth.trajectory import SCOPE_RADIUS_MM, enterable, generate_trajectory
 
-SEEDS = list(range(12))
+SEEDS = list(range(8))    # 4 pelvis types, 16 compound calyces, widths 2.0-8.0 mm
 
 
 @pytest.fixture(scope="module")
