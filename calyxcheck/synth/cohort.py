@@ -353,7 +353,8 @@ def synthesize(out: str | Path, preset: str = "demo", seed: int = 0, results: st
         _write_gt_poses(out, plan.video_id, trajs[plan.video_id], subframes[plan.video_id])
         if plan.em:
             _write_em(out, plan.video_id, trajs[plan.video_id], em_rng)
-    seen = {p.video_id: seen_fractions(phantoms[p.phantom_id], seen_faces[p.video_id]) for p in plans}
+    walls = {pid: wall_calyces(ph) for pid, ph in phantoms.items()}
+    seen = {p.video_id: seen_fractions(*walls[p.phantom_id], seen_faces[p.video_id]) for p in plans}
     _write_seen(out, plans, seen)
     _write_sheets(out, plans, phantoms, trajs, seen)
     cfg = _write_config(out, results)
@@ -449,18 +450,23 @@ def _write_em(out: Path, vid: str, tr: Trajectory, rng: np.random.Generator):
                     "noise": {"position_mm_rms": 0.5, "rotation_deg_rms": 1.0}}, indent=2))
 
 
-def seen_fractions(ph: Phantom, seen: np.ndarray) -> dict[int, float]:
-    """Calyx label -> the share of its wall's area that a video showed (within SEEN_MM), from
-    the triangles its frames hit (``seen`` (n_wall_faces,) bool). A triangle belongs to the
-    calyx whose lumen lies 0.3 mm inside it."""
+def wall_calyces(ph: Phantom) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Per wall triangle the calyx label whose lumen lies 0.3 mm inside it (0: none) (f,), the
+    triangles' areas (f,) mm^2, and the phantom's calyx labels."""
     wall = ph.wall
     inner = wall.triangles_center - 0.3 * wall.face_normals      # normals point out of the lumen
     _, lab = ph.anatomy.sdf_and_labels(inner)
-    area = wall.area_faces
+    return lab, np.asarray(wall.area_faces), [r["label"] for r in ph.anatomy.calyx_table()]
+
+
+def seen_fractions(face_label: np.ndarray, area: np.ndarray, calyces: list[int],
+                   seen: np.ndarray) -> dict[int, float]:
+    """Calyx label -> the share of its wall's area that a video showed (within SEEN_MM), from
+    the triangles its frames hit (``seen`` (f,) bool) and :func:`wall_calyces`'s labels."""
     out = {}
-    for row in ph.anatomy.calyx_table():
-        own = lab == row["label"]
-        out[row["label"]] = float(area[own & seen].sum() / max(area[own].sum(), 1e-9))
+    for label in calyces:
+        own = face_label == label
+        out[label] = float(area[own & seen].sum() / max(area[own].sum(), 1e-9))
     return out
 
 
