@@ -167,8 +167,10 @@ def _place(rng, prm: AnatomyParams, branches: list[Branch], name: str, label: in
 
     Places are drawn CANDIDATES at a time and the one with the most tissue to the rest is
     kept if it keeps ``min_wall_mm``: a calyx that takes the roomiest of a few places leaves
-    room for its siblings, where the first place that fits often blocks them (first fit found
-    room for 8 of 24 seeds' 7-13 calyces, best of 8 for all). At most ROUNDS rounds."""
+    room for its siblings, where the first place that fits often blocks them. (Within 25
+    attempts, first fit laid out 8 of 24 seeds and the roomiest of 8 alone 11; with the longer
+    junction of wide infundibula and a plain calyx where a turned-back one has no room, 20,
+    and every one of seeds 0-39 within the 200 attempts.) At most ROUNDS rounds."""
     size = dict(r_cup=rng.uniform(*prm.cup_radius), r_inf=_infundibulum_radius(rng, prm),
                 length=rng.uniform(*prm.calyx_depth), compound=rng.random() < compound_p,
                 three=rng.random() < 0.2)
