@@ -166,11 +166,11 @@ def external_phantom(src: AnatomySource, seed: int, n_stones: tuple[int, int] = 
     import trimesh
 
     vol, table = read_anatomy(src)
-    mask = vol.labels > 0
-    auto = label_calyces(LabelVolume(mask.astype(np.int32), vol.affine, {}, vol.path), label_conf)
     if table is None and len(_lumen_labels(vol)) > 1 and src.calyces != "auto":
         raise SegmentationError(f"{vol.name}: the volume has several labels; give its calyx "
                                 "table (--calyces TSV) or --calyces auto to label it anew")
+    mask = vol.labels > 0
+    auto = label_calyces(LabelVolume(mask.astype(np.int32), vol.affine, {}, vol.path), label_conf)
     if table is None:
         labels, names = auto.volume.labels, dict(auto.names)
         branch_label = {c["label"]: c["label"] for c in auto.calyces}
@@ -180,14 +180,14 @@ def external_phantom(src: AnatomySource, seed: int, n_stones: tuple[int, int] = 
         branch_label = _match_branches(auto, labels, vol, table)
     spacing = vol.spacing_mm.astype(np.float64)
     mask = auto.volume.labels > 0        # the largest connected lumen, as labelled
-    labels = np.where(mask, labels, 0)
+    labels = np.where(mask, labels, 0).astype(np.int32)
     sdf = signed_distance(mask, spacing)
     cups = {}                    # label -> (centroid mm, largest clearance inside, mm)
     for lab in names:
         ijk = np.argwhere(labels == lab)
         cups[lab] = (ijk.mean(0) @ vol.affine[:3, :3].T + vol.affine[:3, 3],
                      float(-sdf[tuple(ijk.T)].min()))
-    anat = VoxelAnatomy([], seed, pelvis_type="", labels=labels.astype(np.int32),
+    anat = VoxelAnatomy([], seed, pelvis_type="", labels=labels,
                         affine=vol.affine, sdf_grid=sdf, names=names)
     anat.branches = _branches_from_tree(auto, branch_label, names, cups, anat.sdf)
     v, f, _, _ = marching_cubes(np.pad(sdf, 1, constant_values=float(sdf.max())), 0.0)
@@ -199,7 +199,7 @@ def external_phantom(src: AnatomySource, seed: int, n_stones: tuple[int, int] = 
     stones, spheres = _make_stones(anat, rng, int(rng.integers(n_stones[0], n_stones[1] + 1)))
     log.info("%s: %d calyces (%s labels), %d branches, wall %d faces", vol.name, len(names),
              "automatic" if table is None else "the file's", len(anat.branches), len(wall.faces))
-    return ExternalPhantom(anat, labels.astype(np.int32), sdf, vol.affine[:3, 3].copy(),
+    return ExternalPhantom(anat, labels, sdf, vol.affine[:3, 3].copy(),
                            float(np.min(spacing)), wall, stones, spheres, affine=vol.affine)
 
 
