@@ -1,7 +1,8 @@
 # calyxcheck — the two commands:
 #   make demo   set up, generate the synthetic demo cohort, run the whole pipeline
-#   make test   set up if needed, run the whole test suite (what CI runs)
+#   make test   set up if needed, run the test suite (CI runs it, then make test-extended)
 #   make test-fast   the edit-test loop: every test but the slow end-to-end ones (< 3 min)
+#   make test-all    make test and make test-extended (the cohorts beyond the tiny pipeline)
 # Set-up is idempotent: .venv is created once and reinstalled only when pyproject.toml changes.
 
 PYTHON   ?= python3
@@ -16,7 +17,7 @@ BENCH_DIR ?= bench
 DEMO_OUT ?= results/demo
 SEED     ?= 7
 
-.PHONY: demo test test-fast test-all bench setup system-deps browser lint clean-demo
+.PHONY: demo test test-fast test-extended test-all bench setup system-deps browser lint clean-demo
 
 setup: $(STAMP)
 
@@ -79,17 +80,23 @@ demo: $(STAMP) system-deps $(DEMO_DIR)/config.yaml
 
 PYTEST := $(BIN)/pytest -q --durations=12 -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
-# the whole suite, the slow end-to-end modules included; CI (.ci/run) runs this
+# every test but those marked extended (an end-to-end run on a cohort of its own beyond the
+# tiny pipeline's: `.venv/bin/pytest -m extended --collect-only -q` lists them); CI (.ci/run)
+# runs this, then test-extended
 test: $(STAMP) system-deps browser
-	$(PYTEST)
+	$(PYTEST) -m "not extended"
+
+# the tests marked extended alone
+test-extended: $(STAMP) system-deps browser
+	$(PYTEST) -m extended
 
 # the edit-test loop: every test but those marked slow (end to end: Snakemake jobs, a generated
 # cohort, a whole reference; or over ~10 s: `.venv/bin/pytest -m slow --collect-only -q` lists them)
 test-fast: $(STAMP) system-deps browser
 	$(PYTEST) -m "not slow"
 
-# the same as make test (its earlier name for the whole suite)
-test-all: test
+# the whole suite: what CI runs
+test-all: test test-extended
 
 # the benchmark (not CI): the demo seed's cohort in $(BENCH_DIR)/, the whole workflow, per-step
 # seconds, frames/s and peak RSS, stage 2 again in process (median of 3), accuracy -> bench.json
