@@ -83,6 +83,34 @@ def test_sift_extractor_is_safe_in_threads(world, mask):
         assert np.array_equal(f.keypoints, ref.keypoints) and np.array_equal(f.descriptors, ref.descriptors), k
 
 
+def test_sift_first_octave_0_finds_the_coarser_octaves_keypoints(world, mask):
+    """``first_octave: 0`` (the query frames' default) gives the keypoints of OpenCV's own scale
+    space from octave 0 up, in the same pixel convention: each lies within 1 px of one of the
+    full scale space's keypoints of that size (diameter > 3.2 px, octave >= 0) for >= 75 % of
+    them, median 0.15 px, no mean offset over 0.05 px (a wrong half-pixel convention gives
+    0.25), the same size and descriptor (cosine >= 0.99)."""
+    from scipy.spatial import cKDTree
+
+    _, scene, tr = world
+    full, half = make_extractor({}), make_extractor({"first_octave": 0})
+    offsets, dists = [], []
+    for i in range(400, 480, 20):
+        g = cv2.cvtColor(render(scene, tr, i), cv2.COLOR_BGR2GRAY)
+        a, b = full(g, mask), half(g, mask)
+        assert b.image_size == a.image_size and 50 <= len(b) < len(a)
+        coarse = a.scales > 3.2
+        d, j = cKDTree(a.keypoints[coarse]).query(b.keypoints)
+        near = d < 1.0
+        assert near.mean() >= 0.75, near.mean()
+        offsets.append(b.keypoints[near] - a.keypoints[coarse][j[near]])
+        dists.append(d[near])
+        np.testing.assert_allclose(np.median(b.scales[near] / a.scales[coarse][j[near]]), 1.0, atol=0.02)
+        cos = (b.descriptors[near] * a.descriptors[coarse][j[near]]).sum(axis=1)
+        assert np.median(cos) >= 0.99, np.median(cos)
+    assert np.median(np.concatenate(dists)) <= 0.15
+    assert np.abs(np.concatenate(offsets).mean(axis=0)).max() <= 0.05
+
+
 def test_threaded_pair_matching_gives_what_one_thread_gives(world, mask):
     """reconstruct's matching and verification in 2 threads (chunks of 3 pairs, so that the
     chunks finish out of order) returns the same matches, inliers and relative poses, in pair

@@ -54,6 +54,7 @@ DEFAULT_CONF = {
     "contrast_threshold": 0.01,     # OpenCV's default 0.04 finds ~40 features on realistic walls
     "edge_threshold": 10.0,
     "clahe_clip": 2.0,              # local contrast equalisation before detection (0: off)
+    "first_octave": -1,             # -1: OpenCV's doubled image first; 0: the image's own size
     # ALIKED
     "detection_threshold": 0.0,     # ALIKED: > 0 keeps maxima above it; 0 the strongest
     "device": "auto",               # torch device of the learned backends: auto | cpu | cuda

@@ -73,6 +73,7 @@ class _Extracted:
     descriptors: np.ndarray
     seconds: float
     global_descriptor: np.ndarray | None = None
+    grey: np.ndarray | None = None      # the frame, for a second extraction (full_min_inliers)
 
 
 class _Localizer:
@@ -83,7 +84,15 @@ class _Localizer:
 
         self.index, self.camera, self.conf = index, camera, conf
         self.mask = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
-        self.extractor = make_extractor(index.features_conf)
+        # the reference's extractor settings; for SIFT the query's own first octave, and the
+        # full scale space (first octave -1) for the frames that come out weak from it
+        fconf = dict(index.features_conf)
+        self.full_extractor = None
+        if fconf.get("type", "sift") == "sift":
+            if int(conf["query_first_octave"]) == 0 and int(conf["full_min_inliers"]) > 0:
+                self.full_extractor = make_extractor({**fconf, "first_octave": -1})
+            fconf["first_octave"] = int(conf["query_first_octave"])
+        self.extractor = make_extractor(fconf)
         self.fconf = self.extractor.conf
         self.matcher = make_matcher(self.fconf)
         self.pycolmap = pycolmap
@@ -102,6 +111,7 @@ class _Localizer:
                                       "tracking_s"), 0.0)
         self.n_candidates = self.n_survivors = self.n_retrievals = 0
         self.n_tracked = self.n_track_lost = 0
+        self.n_full_scale = 0        # frames extracted again with the full scale space
         self._flow_win = (21, 21)
         self._flow_levels = 3
         # the feature mask, where tracked points must stay (None: the whole image)
@@ -136,12 +146,13 @@ class _Localizer:
                 "checkpoint for reconstruct and localize")
         return net
 
-    def extract(self, grey: np.ndarray) -> _Extracted:
+    def extract(self, grey: np.ndarray, full: bool = False) -> _Extracted:
         """Step 1 alone (thread-safe: no state is touched), so it can run ahead of the rest;
-        with NetVLAD, the frame's global descriptor too."""
+        with NetVLAD, the frame's global descriptor too. ``full``: with the full scale space
+        (the extractor for ``full_min_inliers``)."""
         t0 = time.perf_counter()
         grey = _as_grey(grey)
-        q = self.extractor(grey, self.mask)
+        q = (self.full_extractor if full else self.extractor)(grey, self.mask)
         # the same storage round trip as the reference's descriptors, so both sides match alike
         t = self.fconf["type"]
         q = Features(q.keypoints, q.scales, decode_descriptors(encode_descriptors(q.descriptors, t), t),
@@ -153,7 +164,8 @@ class _Localizer:
         if self.netvlad is not None and self.conf["retrieval_k"] > 0 \
                 and len(q) >= self.conf["min_features"]:
             g = self.netvlad(grey, self.mask)
-        return _Extracted(q, q.descriptors, time.perf_counter() - t0, g)
+        return _Extracted(q, q.descriptors, time.perf_counter() - t0, g,
+                          grey if self.full_extractor is not None and not full else None)
 
     def _retrieve(self, ex: _Extracted, qdesc: np.ndarray) -> list[int]:
         """Step 2's global retrieval: the top ``retrieval_k`` reference images of one frame."""
@@ -166,9 +178,25 @@ class _Localizer:
         return [int(i) for i in top_k(g[None], self.index.vlad, int(self.conf["retrieval_k"]))[0]]
 
     def __call__(self, grey: np.ndarray | _Extracted, prior_centre: np.ndarray | None) -> _FrameResult:
-        """Steps 1-4 of one frame: ``grey`` (h, w) uint8, or its :meth:`extract` result."""
-        conf, index = self.conf, self.index
+        """Steps 1-4 of one frame: ``grey`` (h, w) uint8, or its :meth:`extract` result.
+
+        With ``query_first_octave`` 0, a frame that is not localized from those features, or
+        has fewer than ``full_min_inliers`` PnP inliers, goes through steps 1-4 once more with
+        the full scale space; the result with more inliers is kept."""
         ex = grey if isinstance(grey, _Extracted) else self.extract(grey)
+        res = self._steps(ex, prior_centre)
+        if self.full_extractor is None or ex.grey is None or \
+                (res.reason is None and res.n_inliers >= int(self.conf["full_min_inliers"])):
+            return res
+        self.n_full_scale += 1
+        again = self._steps(self.extract(ex.grey, full=True), prior_centre)
+        if again.reason is None and (res.reason is not None or again.n_inliers > res.n_inliers):
+            return again
+        return res
+
+    def _steps(self, ex: _Extracted, prior_centre: np.ndarray | None) -> _FrameResult:
+        """Steps 2-4 of one frame from its step-1 result."""
+        conf, index = self.conf, self.index
         q, qdesc = ex.features, ex.descriptors
         self.timings["features_s"] += ex.seconds
         t1 = time.perf_counter()
@@ -289,7 +317,8 @@ class _Localizer:
         pyramidal Lucas-Kanade flow and back; it is kept when the flow succeeded both ways,
         lands inside the feature mask, and the backward flow ends within ``track_max_fb_px``
         of the start. PnP as in step 4 (same threshold, camera fixed) on the kept points and
-        their 3D points gives the pose, accepted with ``min_pnp_inliers`` inliers that are
+        their 3D points gives the pose, accepted with ``min_pnp_inliers`` inliers (with
+        ``query_first_octave`` 0, ``full_min_inliers``) that are
         ``min_pnp_inlier_ratio`` of the kept points and ``track_min_inlier_ratio`` of the
         points carried over. Returns (result, track for the next frame), or (None, None) when
         the track is lost: the frame then needs steps 1-4.
@@ -314,6 +343,8 @@ class _Localizer:
                 (np.linalg.norm(pb - track.points, axis=1) <= conf["track_max_fb_px"])
             ok &= self.camera.on_image(p1, self._inside_mask)
             n_need = max(int(conf["min_pnp_inliers"]), 4)
+            # a tracked pose must be as strong as a full-path pose that skips the full scale space
+            n_track = max(n_need, int(conf["full_min_inliers"])) if self.full_extractor is not None else n_need
             res = None
             if ok.sum() >= n_need:
                 pts, pid = p1[ok], track.point_ids[ok]
@@ -326,7 +357,7 @@ class _Localizer:
             if res is not None:
                 n = int(res["num_inliers"])
                 R, t = _pose(res)
-                if R is not None and n >= n_need and n >= conf["min_pnp_inlier_ratio"] * len(pts) \
+                if R is not None and n >= n_track and n >= conf["min_pnp_inlier_ratio"] * len(pts) \
                         and n >= conf["track_min_inlier_ratio"] * len(track.points):
                     keep = np.asarray(res["inlier_mask"], bool).reshape(-1)
                     self.n_tracked += 1
@@ -537,6 +568,8 @@ def localize_video(index: ReferenceIndex, frames: Iterable[tuple[int, float, np.
         "n_surviving_candidates_mean": round(loc.n_survivors / max(k, 1), 2),
         "retrieval_share": round(loc.n_retrievals / max(k, 1), 3),  # frames that needed step 2
         "tracked_share": round(loc.n_tracked / max(k, 1), 3),       # frames localized by tracking
+        # frames extracted again with the full scale space (full_min_inliers)
+        "full_scale_share": round(loc.n_full_scale / max(k, 1), 3),
         "n_tracks_lost": loc.n_track_lost,
         "n_reference_images": len(index),
         "reference": index.source,

@@ -15,6 +15,15 @@ from ..io import merge_conf
 
 DEFAULT_CONF = {
     "features": None,            # extractor settings; None: those the reference was built with
+    # SIFT's first octave for query frames (features.first_octave), whatever the reference's:
+    # -1 OpenCV's doubled image, as the reference; 0 the frame's own resolution (a third of
+    # the SIFT time; not the default yet: environment-notes.md, "Stage 2: the query's first
+    # octave")
+    "query_first_octave": -1,
+    # with query_first_octave 0: a frame localized from those features with fewer PnP inliers
+    # than this, or not at all, goes through steps 1-4 again with the full scale space, and a
+    # tracked pose needs as many, else the frame goes through steps 1-4 (0: neither)
+    "full_min_inliers": 40,
     "min_sharpness_rel": 0.35,   # main(): frames below this share of the median sharpness: blurred
     "min_features": 30,          # fewer query features: too_few_features
     "retrieval_k": 10,           # candidates by global (VLAD or NetVLAD) retrieval

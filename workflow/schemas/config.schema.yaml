@@ -41,6 +41,13 @@ $defs:
         description: SIFT only. CLAHE clip limit applied before detection (0 disables it; default 2).
         type: number
         minimum: 0
+      first_octave:
+        description: >-
+          SIFT only. The scale space's first octave: -1 (the default, OpenCV's) starts from the
+          image doubled and finds the finest-scale keypoints too; 0 starts from the image's own
+          resolution, a third of the cost. localize.query_first_octave sets it for query frames.
+        type: integer
+        enum: [-1, 0]
       detection_threshold:
         description: >-
           ALIKED keypoint score threshold; 0 (the default) keeps the max_keypoints strongest
@@ -878,6 +885,26 @@ properties:
         type: [object, "null"]
         $ref: "#/$defs/features"
         default: null
+      query_first_octave:
+        description: >-
+          SIFT only: the first octave of the query frames' scale space (features.first_octave),
+          whatever the reference's. -1 (the default) detects on OpenCV's doubled image as the
+          reference does; 0 on the frame's own resolution, a third of the SIFT time, with
+          full_min_inliers as its safety net (measured in environment-notes.md, "Stage 2: the
+          query's first octave").
+        type: integer
+        enum: [-1, 0]
+        default: -1
+      full_min_inliers:
+        description: >-
+          With query_first_octave 0 only: a frame localized from its features with fewer PnP
+          inliers than this, or not localized, goes through features, matching and PnP once
+          more with the full scale space (first octave -1), and keeps the pose with more
+          inliers; a tracked pose needs as many inliers, else its frame goes through the full
+          path. 0 does neither.
+        type: integer
+        minimum: 0
+        default: 40
       min_sharpness_rel:
         description: Frames below this share of the video's median sharpness are `blurred`.
         type: number
