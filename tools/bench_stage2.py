@@ -3,11 +3,12 @@
 Runs the library functions of the three stages on query videos of a finished run (frames and
 reference already there; nothing under ``results/`` is written) and prints, per video and
 pooled: frames, ms per frame of each step, seconds per 1000 frames, frames per second, the
-localized fraction and, with ``--ground-truth``, the camera-centre error against the synthetic
-truth. ``--width 320`` upscales the query frames (bicubic) and the calibration to 320 px before
-anything runs, to time the issue's 320 px case against a 256 px demo reference; the accuracy of
-an upscaled run is not that of native 320 px frames. Not for CI: machines here are shared, so
-quote medians of repeats and compare ratios on the same machine.
+localized fraction and, with ``--ground-truth``, the camera-centre error (mm) and the rotation
+error (degrees, p90 and max) against the synthetic truth. ``--width 320`` upscales the query
+frames (bicubic) and the calibration to 320 px before anything runs, to time the issue's 320 px
+case against a 256 px demo reference; the accuracy of an upscaled run is not that of native
+320 px frames. Not for CI: machines here are shared, so quote medians of repeats and compare
+ratios on the same machine.
 
     .venv/bin/python tools/bench_stage2.py results/demo --ground-truth data/demo/ground_truth \\
         --videos phantom-B_expert,phantom-A_trainee-2 --threads 2 --width 320 --repeat 3
@@ -118,6 +119,8 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
         out.update(err_mean=float(err.mean()), err_median=float(np.median(err)),
                    err_p90=float(np.percentile(err, 90)), err_max=float(err.max()),
                    n_gross=int((err > 10).sum()))
+        rot = rotation_errors_deg(poses, gt_path)
+        out.update(rot_p90=float(np.percentile(rot, 90)), rot_max=float(rot.max()))
         # a pose of its own (not interpolated) on the frames the renderer blurred, and the rest
         blurred = blurred_frames(poses["frame"].to_numpy(), gt_path, blur_px)
         real = poses["localized"].to_numpy() & ~poses["interpolated"].to_numpy()
@@ -129,6 +132,19 @@ def run_video(results: Path, video: str, intrinsics: Path, conf: dict, threads: 
         if cls is not None:
             out.update(n_calyces=cls["n_calyces"], n_correct=cls["n_correct"])
     return out
+
+
+def rotation_errors_deg(poses, gt_path: Path) -> np.ndarray:
+    """Rotation errors (degrees) of the localized, not interpolated frames against the
+    synthetic truth (both camera-from-CT), in frame order."""
+    gt = pq.read_table(gt_path).to_pandas().set_index("frame")
+    tab = poses.to_pandas()
+    tab = tab[tab["localized"] & ~tab["interpolated"]]
+    cols = ["qw", "qx", "qy", "qz"]
+    q_est = tab[cols].to_numpy(float)
+    q_gt = gt.loc[tab["frame"].to_numpy(), cols].to_numpy(float)
+    dot = np.abs(np.sum(q_est * q_gt, axis=1) / (np.linalg.norm(q_est, axis=1) * np.linalg.norm(q_gt, axis=1)))
+    return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
 
 
 def _run_alone(video: str, run) -> dict:
@@ -199,7 +215,8 @@ def main(argv=None) -> int:
     print(f"threads {args.threads}, {args.processes} video(s) at a time, width {args.width or 'native'}, "
           f"{args.repeat} repeat(s), medians")
     print(f"{'video':<22}{'px':>5}{'frames':>7}{'feat ms':>8}{'loc ms':>8}{'vis ms':>8}{'vst ms':>8}"
-          f"{'s/1000':>8}{'fps':>7}{'loc %':>7}{'err mean':>9}{'median':>8}{'p90':>7}{'max':>7}{'>10mm':>6}")
+          f"{'s/1000':>8}{'fps':>7}{'loc %':>7}{'err mean':>9}{'median':>8}{'p90':>7}{'max':>7}{'>10mm':>6}"
+          f"{'rot p90':>8}{'max':>6}")
     tot_frames, tot = 0, dict.fromkeys(keys, 0.0)
     for v in videos:
         med = {k: statistics.median(x[k] for x in rows[v]) for k in keys}
@@ -209,7 +226,8 @@ def main(argv=None) -> int:
         for k in keys:
             tot[k] += med[k] * first["frames"]
         acc = (f"{first['err_mean']:>9.2f}{first['err_median']:>8.2f}{first['err_p90']:>7.2f}"
-               f"{first['err_max']:>7.2f}{first['n_gross']:>6d}") if "err_mean" in first else ""
+               f"{first['err_max']:>7.2f}{first['n_gross']:>6d}{first['rot_p90']:>8.2f}"
+               f"{first['rot_max']:>6.2f}") if "err_mean" in first else ""
         print(f"{v:<22}{first['width']:>5}{first['frames']:>7}{med['features_ms']:>8.1f}"
               f"{med['localize_ms']:>8.1f}{med['visibility_ms']:>8.1f}{med['visitation_ms']:>8.2f}"
               f"{per:>8.1f}{1000 / per:>7.1f}{100 * first['localized']:>7.1f}{acc}")
