@@ -282,6 +282,29 @@ def test_query_video_is_localized_within_tolerance(query_run):
     assert not table["interpolated"].to_numpy().any()
 
 
+def test_query_scale_space_from_octave_0_meets_the_same_tolerances(world, index, reference):
+    """``query_first_octave: 0`` (off by default) with its safety nets (``full_min_inliers``
+    40): the same query localized within the default test's tolerances, the weak frames run
+    again with the full scale space (some, not all), the jump still rejected."""
+    ph, scene, _, expert = world
+    _, mask = reference
+    frames = []
+    for k, i in enumerate(QUERY_FRAMES):
+        src = JUMP_FRAME if k == JUMP_AT else i
+        frames.append((i, i / FPS, cv2.cvtColor(_render(scene, expert, src, 1000), cv2.COLOR_BGR2GRAY)))
+    table = localize_video(index, frames, CAM, mask, {"query_first_octave": 0}, inside=ph.inside)
+    meta = json.loads(table.schema.metadata[b"localization"])
+    assert 0 < meta["full_scale_share"] < 0.5, meta["full_scale_share"]
+    ok, R, t = _poses(table)
+    keep = np.arange(len(QUERY_FRAMES)) != JUMP_AT
+    assert not ok[JUMP_AT] and ok[keep].mean() >= MIN_LOCALIZED
+    idx = np.nonzero(ok & keep)[0]
+    pos = np.array([np.linalg.norm(camera_center(R[k], t[k]) - expert.position_mm[QUERY_FRAMES[k]]) for k in idx])
+    rot = np.array([_rot_deg(R[k], expert.R[QUERY_FRAMES[k]]) for k in idx])
+    assert np.median(pos) < MEDIAN_POS_MM and pos.max() < MAX_POS_MM, pos
+    assert np.median(rot) < MEDIAN_ROT_DEG and rot.max() < MAX_ROT_DEG, rot
+
+
 def test_threaded_feature_extraction_gives_the_same_poses(world, index, reference, query_run):
     """workers=2 extracts features ahead in threads; extraction depends on the frame alone, so
     every frame gets the same outcome and pose as in the single-threaded run."""

@@ -21,7 +21,8 @@ from calyxcheck.synth.cohort import synthesize
 from calyxcheck.synth.external import AnatomySource
 from calyxcheck.synth.phantom import build_phantom
 
-# renders a cohort of its own and runs the whole workflow on it (~5 min): make test-extended
+# renders a cohort of its own and runs the whole workflow on it (~3.5 min alone, ~5 beside the
+# rest of the suite): make test-extended
 pytestmark = [pytest.mark.slow, pytest.mark.extended]
 
 REPO = Path(__file__).resolve().parents[1]

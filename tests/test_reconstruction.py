@@ -84,7 +84,7 @@ def test_sift_extractor_is_safe_in_threads(world, mask):
 
 
 def test_sift_first_octave_0_finds_the_coarser_octaves_keypoints(world, mask):
-    """``first_octave: 0`` (the query frames' default) gives the keypoints of OpenCV's own scale
+    """``first_octave: 0`` (what ``localize.query_first_octave: 0`` asks for) gives the keypoints of OpenCV's own scale
     space from octave 0 up, in the same pixel convention: each lies within 1 px of one of the
     full scale space's keypoints of that size (diameter > 3.2 px, octave >= 0) for >= 75 % of
     them, median 0.15 px, no mean offset over 0.05 px (a wrong half-pixel convention gives

@@ -344,7 +344,8 @@ class _Localizer:
             ok &= self.camera.on_image(p1, self._inside_mask)
             n_need = max(int(conf["min_pnp_inliers"]), 4)
             # a tracked pose must be as strong as a full-path pose that skips the full scale space
-            n_track = max(n_need, int(conf["full_min_inliers"])) if self.full_extractor is not None else n_need
+            n_track = n_need if self.full_extractor is None else \
+                max(n_need, int(conf["full_min_inliers"]))
             res = None
             if ok.sum() >= n_need:
                 pts, pid = p1[ok], track.point_ids[ok]

@@ -17,8 +17,7 @@ DEFAULT_CONF = {
     "features": None,            # extractor settings; None: those the reference was built with
     # SIFT's first octave for query frames (features.first_octave), whatever the reference's:
     # -1 OpenCV's doubled image, as the reference; 0 the frame's own resolution (a third of
-    # the SIFT time; not the default yet: environment-notes.md, "Stage 2: the query's first
-    # octave")
+    # the SIFT time; not the default yet: environment-notes.md, "Stage 2 on 2026-12-25")
     "query_first_octave": -1,
     # with query_first_octave 0: a frame localized from those features with fewer PnP inliers
     # than this, or not at all, goes through steps 1-4 again with the full scale space, and a

@@ -890,8 +890,8 @@ properties:
           SIFT only: the first octave of the query frames' scale space (features.first_octave),
           whatever the reference's. -1 (the default) detects on OpenCV's doubled image as the
           reference does; 0 on the frame's own resolution, a third of the SIFT time, with
-          full_min_inliers as its safety net (measured in environment-notes.md, "Stage 2: the
-          query's first octave").
+          full_min_inliers as its safety net (measured in environment-notes.md, "Stage 2 on
+          2026-12-25").
         type: integer
         enum: [-1, 0]
         default: -1
