@@ -195,13 +195,27 @@ def query_run(world, index, reference):
     by a frame from the ureter (a jump of ~40 mm in 0.1 s)."""
     ph, scene, _, expert = world
     _, mask = reference
-    frames = []
-    for k, i in enumerate(QUERY_FRAMES):
-        src = JUMP_FRAME if k == JUMP_AT else i
-        grey = cv2.cvtColor(_render(scene, expert, src, 1000), cv2.COLOR_BGR2GRAY)
-        frames.append((i, i / FPS, grey))
-    table = localize_video(index, frames, CAM, mask, {}, inside=ph.inside)
+    table = localize_video(index, _query_frames(scene, expert), CAM, mask, {}, inside=ph.inside)
     return table, expert
+
+
+def _query_frames(scene, expert) -> list:
+    """(frame, t_s, grey) of the expert's calyx visit, QUERY_FRAMES rendered with noise seed
+    offset 1000, the frame at position JUMP_AT replaced by JUMP_FRAME from the ureter."""
+    return [(i, i / FPS, cv2.cvtColor(_render(scene, expert, JUMP_FRAME if k == JUMP_AT else i, 1000),
+                                      cv2.COLOR_BGR2GRAY))
+            for k, i in enumerate(QUERY_FRAMES)]
+
+
+def _query_errors(table, expert):
+    """(localized (n,) bool, localized share without the jump, centre errors mm, rotation
+    errors deg) of the frames localized, the jump left out."""
+    ok, R, t = _poses(table)
+    keep = np.arange(len(QUERY_FRAMES)) != JUMP_AT
+    idx = np.nonzero(ok & keep)[0]
+    pos = np.array([np.linalg.norm(camera_center(R[k], t[k]) - expert.position_mm[QUERY_FRAMES[k]]) for k in idx])
+    rot = np.array([_rot_deg(R[k], expert.R[QUERY_FRAMES[k]]) for k in idx])
+    return ok, ok[keep].mean(), pos, rot
 
 
 def _poses(table):
@@ -262,15 +276,7 @@ def test_bad_reference_is_a_clear_error(tmp_path, reference):
 # ---------------------------------------------------------------------- localization
 def test_query_video_is_localized_within_tolerance(query_run):
     table, expert = query_run
-    ok, R, t = _poses(table)
-    keep = np.arange(len(QUERY_FRAMES)) != JUMP_AT
-    frac = ok[keep].mean()
-    pos_err, rot_err = [], []
-    for k in np.nonzero(ok & keep)[0]:
-        i = QUERY_FRAMES[k]
-        pos_err.append(np.linalg.norm(camera_center(R[k], t[k]) - expert.position_mm[i]))
-        rot_err.append(_rot_deg(R[k], expert.R[i]))
-    pos_err, rot_err = np.array(pos_err), np.array(rot_err)
+    ok, frac, pos_err, rot_err = _query_errors(table, expert)
     print(f"localized {frac:.2f}; centre error median {np.median(pos_err):.3f} max {pos_err.max():.3f} mm; "
           f"rotation median {np.median(rot_err):.2f} max {rot_err.max():.2f} deg")
     assert frac >= MIN_LOCALIZED, table.select(["frame", "reason", "n_inliers"]).to_pylist()
@@ -288,19 +294,12 @@ def test_query_scale_space_from_octave_0_meets_the_same_tolerances(world, index,
     again with the full scale space (some, not all), the jump still rejected."""
     ph, scene, _, expert = world
     _, mask = reference
-    frames = []
-    for k, i in enumerate(QUERY_FRAMES):
-        src = JUMP_FRAME if k == JUMP_AT else i
-        frames.append((i, i / FPS, cv2.cvtColor(_render(scene, expert, src, 1000), cv2.COLOR_BGR2GRAY)))
+    frames = _query_frames(scene, expert)
     table = localize_video(index, frames, CAM, mask, {"query_first_octave": 0}, inside=ph.inside)
     meta = json.loads(table.schema.metadata[b"localization"])
     assert 0 < meta["full_scale_share"] < 0.5, meta["full_scale_share"]
-    ok, R, t = _poses(table)
-    keep = np.arange(len(QUERY_FRAMES)) != JUMP_AT
-    assert not ok[JUMP_AT] and ok[keep].mean() >= MIN_LOCALIZED
-    idx = np.nonzero(ok & keep)[0]
-    pos = np.array([np.linalg.norm(camera_center(R[k], t[k]) - expert.position_mm[QUERY_FRAMES[k]]) for k in idx])
-    rot = np.array([_rot_deg(R[k], expert.R[QUERY_FRAMES[k]]) for k in idx])
+    ok, frac, pos, rot = _query_errors(table, expert)
+    assert not ok[JUMP_AT] and frac >= MIN_LOCALIZED
     assert np.median(pos) < MEDIAN_POS_MM and pos.max() < MAX_POS_MM, pos
     assert np.median(rot) < MEDIAN_ROT_DEG and rot.max() < MAX_ROT_DEG, rot
 
@@ -310,10 +309,7 @@ def test_threaded_feature_extraction_gives_the_same_poses(world, index, referenc
     every frame gets the same outcome and pose as in the single-threaded run."""
     ph, scene, _, expert = world
     _, mask = reference
-    frames = []
-    for k, i in enumerate(QUERY_FRAMES):
-        src = JUMP_FRAME if k == JUMP_AT else i
-        frames.append((i, i / FPS, cv2.cvtColor(_render(scene, expert, src, 1000), cv2.COLOR_BGR2GRAY)))
+    frames = _query_frames(scene, expert)
     frames[1] = (frames[1][0], frames[1][1], None)     # a blurred frame goes through untouched
     single = localize_video(index, frames, CAM, mask, {}, inside=ph.inside, workers=1)
     threaded = localize_video(index, frames, CAM, mask, {}, inside=ph.inside, workers=2)
