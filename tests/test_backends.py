@@ -125,7 +125,10 @@ def test_missing_weights_stop_the_workflow_with_the_install_command(tmp_path, mo
 
 
 # ---------------------------------------------------------------------- end to end
-@pytest.mark.slow    # LightGlue on 14 pairs, twice (~13 s)
+# The learned pair end to end on the CPU (~75 s of the suite together): the GPU path's check, in
+# make test-extended (CI runs it); make test keeps the seam's fast tests above.
+@pytest.mark.slow    # LightGlue on 14 pairs, twice (~13-20 s)
+@pytest.mark.extended
 def test_lightglue_in_the_jobs_threads_matches_as_in_one(world):  # noqa: F811
     """On the CPU the reference's LightGlue pairs run in the job's threads (match_pairs with 2
     workers, one torch thread each): the same matches and the same verified inliers as in one
@@ -160,7 +163,8 @@ def test_lightglue_in_the_jobs_threads_matches_as_in_one(world):  # noqa: F811
         np.testing.assert_array_equal(v1[0], v2[0])
 
 
-@pytest.mark.slow    # a whole reference and its queries with the learned pair (~40 s)
+@pytest.mark.slow    # a whole reference and its queries with the learned pair (~40-55 s)
+@pytest.mark.extended
 def test_aliked_lightglue_reference_localizes_held_out_frames(world, tmp_path):  # noqa: F811
     """A short reference stretch built with ALIKED + LightGlue registers every keyframe within
     0.3 mm (mean, after a similarity to the truth), stores float descriptors, and frames between
