@@ -20,7 +20,7 @@ from calyxcheck.synth.anatomy import generate_anatomy
 from calyxcheck.synth.kidneys import SAMPAIO_TYPES, VARIED
 from calyxcheck.synth.phantom import build_phantom
 from calyxcheck.synth.render import Scene, render_frame
-from calyxcheck.synth.saline import Medium, Optics
+from calyxcheck.synth.saline import HARD_EFFECTS, Medium, Optics
 from calyxcheck.synth.texture import WallTexture
 from calyxcheck.synth.trajectory import SCOPE_RADIUS_MM, enterable, generate_trajectory
 
@@ -168,6 +168,37 @@ def test_hard_realism_is_noisier_compressed_and_has_particles(scenes):
     b = _render(hard, tr, f, 1, realism="hard", medium=medium, frame_index=f + 90)
     d = np.abs(a.image.astype(int) - b.image.astype(int)).max(axis=2)
     assert (d > 60).sum() >= 3, "no particle moved between the two times"
+
+
+def test_the_hard_effects_switch_one_at_a_time(scenes):
+    """The ablation's switches (tools/bench_realism.py): none of the hard level's effects is the
+    standard level but for its faint specular lobe; all of them is the hard level byte for byte; the codec alone
+    changes the frame and reports its size; the sensor alone makes it noisier."""
+    ph, plain, hard, tr, medium = scenes
+    f = tr.n_frames // 2
+    std = _render(plain, tr, f, 3).image
+    no_effect = Scene(ph.wall, ph.stones, hard.texture, hard.optics.only(()))
+    none = _render(no_effect, tr, f, 3, realism="hard", medium=medium, frame_index=f, effects=frozenset())
+    # with both optics effects off the wall has no specular lobe at all, where the standard
+    # level has its faint one: the same frame but for that
+    assert none.n_bytes == 0
+    assert np.abs(none.image.astype(int) - std.astype(int)).mean() < 2.0
+    full = _render(hard, tr, f, 3, realism="hard", medium=medium, frame_index=f)
+    every = Scene(ph.wall, ph.stones, hard.texture, hard.optics.only(HARD_EFFECTS))
+    same = _render(every, tr, f, 3, realism="hard", medium=medium, frame_index=f,
+                   effects=frozenset(("medium", "sensor", "codec")))
+    np.testing.assert_array_equal(full.image, same.image)
+    codec = _render(plain, tr, f, 3, realism="hard", frame_index=f, effects=frozenset({"codec"}))
+    assert codec.n_bytes > 0 and not np.array_equal(codec.image, std)
+    a, b = (_render(plain, tr, f, s, realism="hard", frame_index=f, effects=frozenset({"sensor"}))
+            for s in (1, 2))
+    m = a.mask
+    noisy = np.std(a.image[m].astype(float) - b.image[m].astype(float))
+    quiet = np.std(_render(plain, tr, f, 1).image[m].astype(float)
+                   - _render(plain, tr, f, 2).image[m].astype(float))
+    assert noisy > 2 * quiet, (noisy, quiet)
+    with pytest.raises(ValueError, match="unknown effects"):
+        hard.optics.only({"fog"})
 
 
 @pytest.mark.slow

@@ -233,7 +233,7 @@ def _flow_blur(camera: Camera, mask: np.ndarray, pix: tuple, rgb: np.ndarray, hi
 def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
                  rng: np.random.Generator, prev_pose: tuple | None = None, shutter: float = 0.25,
                  noise: float = 1.0, realism: str = "standard", medium: Medium | None = None,
-                 frame_index: int = 0) -> Frame:
+                 frame_index: int = 0, effects: frozenset | None = None) -> Frame:
     """Render one video frame at pose (R, t) (cam_from_world, mm).
 
     ``prev_pose`` (R, t) is the previous frame's pose; the exposure covers the last ``shutter``
@@ -241,7 +241,10 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     (about one per pixel of blur, at most ``MAX_SUBFRAMES``; see :func:`_flow_blur`).
     ``realism="hard"`` (:mod:`calyxcheck.synth.saline`) draws ``medium``'s particles and
     bubbles as they are at ``frame_index``, uses a noisier sensor and compresses the frame;
-    the highlights and turbidity come with the scene's ``optics``.
+    the highlights and turbidity come with the scene's ``optics``. ``effects``, at the hard
+    level: which of its image-side effects apply, a subset of ``{"medium", "sensor",
+    "codec"}`` (None: all three); the effect ablation of ``tools/bench_realism.py`` uses it,
+    with :meth:`~calyxcheck.synth.saline.Optics.only` for the scene's two.
     """
     rgb, depth, hits, faces = scene.radiance(camera, R, t)
     mask, _ = scene._camera_rays(camera)
@@ -254,7 +257,8 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
         if n_sub > 1:
             rgb = _flow_blur(camera, mask, pix, rgb, hits, R0, t0, n_sub)
     hard = realism == "hard"
-    if hard and medium is not None:
+    effects = frozenset(("medium", "sensor", "codec") if effects is None else effects) if hard else frozenset()
+    if "medium" in effects and medium is not None:
         full = np.zeros((camera.height, camera.width, 3), np.float32)
         full.reshape(-1, 3)[pix[0]] = rgb
         depth_img = np.full(mask.shape, np.inf, np.float32)
@@ -269,15 +273,16 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     r2 = ((xx - camera.cx) ** 2 + (yy - camera.cy) ** 2) / max(camera.mask_radius, 1.0) ** 2
     img *= (1.0 - 0.35 * r2)[:, None]
     if noise > 0:
-        shot, read = (0.0015 * 2.5 ** 2, 0.016) if hard else (0.0015, 0.004)
+        sensor = "sensor" in effects
+        shot, read = (0.0015 * 2.5 ** 2, 0.016) if sensor else (0.0015, 0.004)
         sigma = noise * np.sqrt(shot * np.clip(img, 0, None) + read ** 2)
         img = img + sigma * rng.standard_normal(img.shape).astype(np.float32)
-        if hard:    # a share of it common to the channels (luma), as a Bayer sensor's is
+        if sensor:  # a share of it common to the channels (luma), as a Bayer sensor's is
             img = img + 0.5 * sigma * rng.standard_normal((len(img), 1)).astype(np.float32)
     img = np.clip(img, 0.0, 1.0) ** (1 / 2.2)
     out = np.zeros((camera.height, camera.width, 3), np.uint8)
     out.reshape(-1, 3)[pix[0]] = np.round(img[:, ::-1] * 255).astype(np.uint8)  # RGB -> BGR
     n_bytes = 0
-    if hard:
+    if "codec" in effects:
         out, n_bytes = compress(out)
     return Frame(out, n_sub, mask, depth, hits, n_bytes, faces)

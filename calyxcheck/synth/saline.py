@@ -30,6 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 REALISMS = ("standard", "hard")
+# the hard level's effects, each of which can be switched alone (Optics.only, render_frame's
+# effects): the first two live in the scene's optics, the others in the frame's rendering
+HARD_EFFECTS = ("highlights", "turbidity", "medium", "sensor", "codec")
 JPEG_QUALITY = 40
 FPS = 30.0
 
@@ -60,6 +63,22 @@ class Optics:
         return cls(off, specular=rng.uniform(2.5, 4.0), shininess=rng.uniform(150, 300),
                    ripple_freq=rng.normal(0, 2.5, (3, 6)), ripple_amp=rng.uniform(0.03, 0.06),
                    sigma_per_mm=rng.uniform(0.008, 0.02), backscatter=rng.uniform(0.03, 0.08))
+
+    def only(self, effects) -> "Optics":
+        """A copy with only ``effects`` of the two the optics carry: ``"highlights"`` (the wet
+        wall's specular lobe and its ripple) and ``"turbidity"`` (attenuation and backscatter);
+        the others are switched off. For the effect ablation (``tools/bench_realism.py``)."""
+        from dataclasses import replace
+
+        unknown = set(effects) - set(HARD_EFFECTS)
+        if unknown:
+            raise ValueError(f"unknown effects {sorted(unknown)}; choose from {list(HARD_EFFECTS)}")
+        out = self
+        if "highlights" not in effects:
+            out = replace(out, specular=0.0, ripple_amp=0.0)
+        if "turbidity" not in effects:
+            out = replace(out, sigma_per_mm=0.0, backscatter=0.0)
+        return out
 
     def normals(self, hit: np.ndarray, n: np.ndarray) -> np.ndarray:
         """(m, 3) hit points and unit normals -> (m, 3) unit normals with the wet ripple."""
