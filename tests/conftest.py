@@ -4,8 +4,9 @@
 two pytest-xdist workers, one module per worker at a time (``--dist loadfile``, so a module's
 fixtures are built once). ``make test`` leaves out the tests marked ``extended`` (the whole
 workflow on a cohort of its own beyond the tiny pipeline's, and the learned features end to end
-on the CPU, the GPU path's check), which ``make test-extended`` runs; ``make test-fast`` also leaves out those marked ``slow``: those that run end to end
-(Snakemake jobs, a generated cohort, a whole reference) or take over ~10 s. In ``make test`` the tiny
+on the CPU, the GPU path's check), which ``make test-extended`` runs; ``make test-fast`` also
+leaves out those marked ``slow``: those that run end to end (Snakemake jobs, a generated
+cohort, a whole reference) or take over ~10 s. In ``make test`` the tiny
 pipeline module takes about half of the suite's time on its own, so it is collected first and
 starts at once on one worker while the other works through the rest; collected where it sorts,
 it would start last and the suite would wait for it alone.

@@ -20,7 +20,7 @@ from calyxcheck.synth.anatomy import generate_anatomy
 from calyxcheck.synth.kidneys import SAMPAIO_TYPES, VARIED
 from calyxcheck.synth.phantom import build_phantom
 from calyxcheck.synth.render import Scene, render_frame
-from calyxcheck.synth.saline import HARD_EFFECTS, Medium, Optics
+from calyxcheck.synth.saline import FRAME_EFFECTS, HARD_EFFECTS, Medium, Optics
 from calyxcheck.synth.texture import WallTexture
 from calyxcheck.synth.trajectory import SCOPE_RADIUS_MM, enterable, generate_trajectory
 
@@ -172,8 +172,9 @@ def test_hard_realism_is_noisier_compressed_and_has_particles(scenes):
 
 def test_the_hard_effects_switch_one_at_a_time(scenes):
     """The ablation's switches (tools/bench_realism.py): none of the hard level's effects is the
-    standard level but for its faint specular lobe; all of them is the hard level byte for byte; the codec alone
-    changes the frame and reports its size; the sensor alone makes it noisier."""
+    standard level but for its faint specular lobe; all of them is the hard level byte for
+    byte; the codec alone changes the frame and reports its size; the sensor alone makes it
+    noisier."""
     ph, plain, hard, tr, medium = scenes
     f = tr.n_frames // 2
     std = _render(plain, tr, f, 3).image
@@ -186,7 +187,7 @@ def test_the_hard_effects_switch_one_at_a_time(scenes):
     full = _render(hard, tr, f, 3, realism="hard", medium=medium, frame_index=f)
     every = Scene(ph.wall, ph.stones, hard.texture, hard.optics.only(HARD_EFFECTS))
     same = _render(every, tr, f, 3, realism="hard", medium=medium, frame_index=f,
-                   effects=frozenset(("medium", "sensor", "codec")))
+                   effects=frozenset(FRAME_EFFECTS))
     np.testing.assert_array_equal(full.image, same.image)
     codec = _render(plain, tr, f, 3, realism="hard", frame_index=f, effects=frozenset({"codec"}))
     assert codec.n_bytes > 0 and not np.array_equal(codec.image, std)

@@ -36,11 +36,10 @@ from calyxcheck.reconstruction import match_pairs
 from calyxcheck.synth.cohort import PRESETS
 from calyxcheck.synth.phantom import build_phantom
 from calyxcheck.synth.render import Scene, render_frame
-from calyxcheck.synth.saline import HARD_EFFECTS, Medium, Optics
+from calyxcheck.synth.saline import FRAME_EFFECTS, HARD_EFFECTS, Medium, Optics
 from calyxcheck.synth.texture import WallTexture
 
 OFFSETS = (4, 8, 16)
-FRAME_SIDE = ("medium", "sensor", "codec")      # render_frame's effects; the others: the optics
 
 
 def configurations() -> dict[str, frozenset]:
@@ -51,9 +50,9 @@ def configurations() -> dict[str, frozenset]:
     return out
 
 
-def load_video(cohort: Path, video: str):
-    """The cohort's summary, the phantom of ``video`` rebuilt, its poses (R (n, 3, 3), t (n, 3))."""
-    summary = json.loads((cohort / "ground_truth" / "cohort.json").read_text())
+def load_video(cohort: Path, summary: dict, video: str):
+    """The phantom of ``video`` rebuilt, its seed, its poses (R (n, 3, 3), t (n, 3) mm);
+    ``summary``: the cohort's ``ground_truth/cohort.json``."""
     if video not in summary["videos"]:
         raise SystemExit(f"{cohort}: no video {video!r} in ground_truth/cohort.json")
     pid = summary["videos"][video]["phantom_id"]
@@ -64,7 +63,7 @@ def load_video(cohort: Path, video: str):
     t = pq.read_table(cohort / "ground_truth" / "poses" / f"{video}.parquet")
     qt = np.stack([t[c].to_numpy() for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")], axis=1)
     R, tt = qt_to_pose(qt)
-    return summary, ph, int(ph_info["seed"]), R, tt
+    return ph, int(ph_info["seed"]), R, tt
 
 
 def main(argv=None) -> int:
@@ -89,7 +88,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown configurations {unknown}; --list shows them")
     summary = json.loads((args.cohort / "ground_truth" / "cohort.json").read_text())
     video = args.video or next(v for v, d in summary["videos"].items() if d["role"] == "reference")
-    summary, ph, seed, R, t = load_video(args.cohort, video)
+    ph, seed, R, t = load_video(args.cohort, summary, video)
     camera = Camera.endoscope(int(summary["image_px"]))
     lo, hi = ph.anatomy.bbox()
     texture = WallTexture.bake(seed, lo, hi, summary["texture"])
@@ -122,7 +121,7 @@ def main(argv=None) -> int:
             img = render_frame(scene, camera, R[f], t[f], np.random.default_rng([video_seed, f]),
                                prev_pose=(R[f - 1], t[f - 1]) if f > 0 else None,
                                realism="hard" if on else "standard", medium=medium, frame_index=f,
-                               effects=on & set(FRAME_SIDE)).image
+                               effects=on & set(FRAME_EFFECTS)).image
             grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
             if args.blur > 0:
                 grey = cv2.GaussianBlur(grey, (0, 0), args.blur)

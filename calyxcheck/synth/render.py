@@ -18,7 +18,7 @@ import trimesh
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..camera import Camera, camera_center
-from .saline import Medium, Optics, compress, splat_medium
+from .saline import FRAME_EFFECTS, Medium, Optics, compress, splat_medium
 from .texture import WallTexture
 
 AMBIENT = 0.06            # share of the mean irradiance that arrives by inter-reflection
@@ -242,8 +242,8 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     ``realism="hard"`` (:mod:`calyxcheck.synth.saline`) draws ``medium``'s particles and
     bubbles as they are at ``frame_index``, uses a noisier sensor and compresses the frame;
     the highlights and turbidity come with the scene's ``optics``. ``effects``, at the hard
-    level: which of its image-side effects apply, a subset of ``{"medium", "sensor",
-    "codec"}`` (None: all three); the effect ablation of ``tools/bench_realism.py`` uses it,
+    level: which of its image-side effects apply, a subset of
+    :data:`~calyxcheck.synth.saline.FRAME_EFFECTS` (None: all three); the effect ablation of ``tools/bench_realism.py`` uses it,
     with :meth:`~calyxcheck.synth.saline.Optics.only` for the scene's two.
     """
     rgb, depth, hits, faces = scene.radiance(camera, R, t)
@@ -257,7 +257,7 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
         if n_sub > 1:
             rgb = _flow_blur(camera, mask, pix, rgb, hits, R0, t0, n_sub)
     hard = realism == "hard"
-    effects = frozenset(("medium", "sensor", "codec") if effects is None else effects) if hard else frozenset()
+    effects = frozenset(FRAME_EFFECTS if effects is None else effects) if hard else frozenset()
     if "medium" in effects and medium is not None:
         full = np.zeros((camera.height, camera.width, 3), np.float32)
         full.reshape(-1, 3)[pix[0]] = rgb
