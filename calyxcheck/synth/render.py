@@ -243,8 +243,9 @@ def render_frame(scene: Scene, camera: Camera, R: np.ndarray, t: np.ndarray,
     bubbles as they are at ``frame_index``, uses a noisier sensor and compresses the frame;
     the highlights and turbidity come with the scene's ``optics``. ``effects``, at the hard
     level: which of its image-side effects apply, a subset of
-    :data:`~calyxcheck.synth.saline.FRAME_EFFECTS` (None: all three); the effect ablation of ``tools/bench_realism.py`` uses it,
-    with :meth:`~calyxcheck.synth.saline.Optics.only` for the scene's two.
+    :data:`~calyxcheck.synth.saline.FRAME_EFFECTS` (None: all three); the effect ablation of
+    ``tools/bench_realism.py`` uses it, with :meth:`~calyxcheck.synth.saline.Optics.only` for
+    the scene's two.
     """
     rgb, depth, hits, faces = scene.radiance(camera, R, t)
     mask, _ = scene._camera_rays(camera)

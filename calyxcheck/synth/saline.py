@@ -25,7 +25,7 @@ same bytes whichever worker renders it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -69,8 +69,6 @@ class Optics:
         """A copy with only ``effects`` of the two the optics carry: ``"highlights"`` (the wet
         wall's specular lobe and its ripple) and ``"turbidity"`` (attenuation and backscatter);
         the others are switched off. For the effect ablation (``tools/bench_realism.py``)."""
-        from dataclasses import replace
-
         unknown = set(effects) - set(HARD_EFFECTS)
         if unknown:
             raise ValueError(f"unknown effects {sorted(unknown)}; choose from {list(HARD_EFFECTS)}")
