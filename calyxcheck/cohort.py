@@ -21,8 +21,8 @@ Tables
 ``visitation``
     ``video_id``, ``phantom_id``, ``operator_id``, ``session_date``, ``calyx_id``,
     ``calyx_name``, ``score``, ``dwell_s``, ``first_seen_s``, ``n_frames_in_view``,
-    ``visited``, ``inside_s`` (null in files written before it existed) -- the visitation
-    parquet files of every query video.
+    ``visited``, ``inside_s``, ``near_score`` (each null in files written before it existed)
+    -- the visitation parquet files of every query video.
 ``trajectory``
     ``video_id``, ``frame``, ``t_s``, ``localized``, ``interpolated``, ``reason``, the camera
     centre ``cx_mm``, ``cy_mm``, ``cz_mm`` in CT (null when not localized), ``n_inliers`` -- the
@@ -301,7 +301,8 @@ def _build(con, sheet, videos, visitation, poses, calyces, annotations, conf) ->
         vis_src = ("SELECT NULL::INTEGER AS calyx_id, NULL::VARCHAR AS calyx_name, "
                    "NULL::DOUBLE AS score, NULL::DOUBLE AS dwell_s, NULL::DOUBLE AS first_seen_s, "
                    "NULL::INTEGER AS n_frames_in_view, NULL::BOOLEAN AS visited, "
-                   "NULL::DOUBLE AS inside_s, NULL::VARCHAR AS filename WHERE false")
+                   "NULL::DOUBLE AS inside_s, NULL::DOUBLE AS near_score, "
+                   "NULL::VARCHAR AS filename WHERE false")
     _q(con, f"""
         CREATE TABLE trajectory AS
         SELECT f.video_id, p.frame, p.t_s, p.localized, p.interpolated, p.reason,
@@ -341,7 +342,7 @@ def _build(con, sheet, videos, visitation, poses, calyces, annotations, conf) ->
         CREATE TABLE visitation AS
         SELECT f.video_id, videos.phantom_id, videos.operator_id, videos.session_date,
                x.calyx_id, x.calyx_name, x.score, x.dwell_s, x.first_seen_s, x.n_frames_in_view,
-               x.visited, x.inside_s
+               x.visited, x.inside_s, x.near_score
         FROM ({vis_src}) x JOIN files f ON f.path = x.filename AND f.kind = 'visitation'
         JOIN videos ON videos.video_id = f.video_id
         ORDER BY f.video_id, x.calyx_id""")

@@ -50,7 +50,7 @@ QT_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
 VISIBILITY_SCHEMA = pa.schema([
     ("frame", pa.int64()), ("t_s", pa.float64()), ("calyx_id", pa.int32()),
     ("n_seen", pa.int32()), ("vertices", pa.list_(pa.int32())), ("interpolated", pa.bool_()),
-    ("camera_inside", pa.bool_()),
+    ("camera_inside", pa.bool_()), ("near_vertices", pa.list_(pa.int32())),
 ])
 
 # stage 'visitation': one row per calyx of the video's phantom
@@ -58,7 +58,7 @@ VISITATION_SCHEMA = pa.schema([
     ("video_id", pa.string()), ("calyx_id", pa.int32()), ("calyx_name", pa.string()),
     ("n_vertices", pa.int64()), ("score", pa.float64()), ("dwell_s", pa.float64()),
     ("first_seen_s", pa.float64()), ("n_frames_in_view", pa.int32()), ("visited", pa.bool_()),
-    ("inside_s", pa.float64()),
+    ("inside_s", pa.float64()), ("near_score", pa.float64()),
 ])
 
 

@@ -4,7 +4,7 @@ The paper's protocol: repeated k-fold cross-validation over the annotated calyce
 repeats by default, seeded). In each fold the threshold is the midpoint of the mean visitation
 score of the calyces annotated *visited* and of those annotated *missed* in the training folds;
 the held-out fold is classified with it (by :func:`calyxcheck.visitation.classify`, so in the
-dwell-aware and inside modes their time rule applies too). Each repeat classifies every calyx
+dwell-aware, inside and near modes their second rule applies too). Each repeat classifies every calyx
 once; its accuracy is one sample, and the accuracy is reported as the mean over repeats with a
 95 % confidence interval (Student t over the repeats). The threshold to use is the mean over all
 folds, reported with its standard deviation.
@@ -71,7 +71,7 @@ def _mean_ci95(samples: np.ndarray) -> tuple[float, list[float]]:
 
 
 def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, seed: int = 0,
-                   visitation_conf: dict | None = None, inside=None) -> dict:
+                   visitation_conf: dict | None = None, inside=None, near=None) -> dict:
     """Repeated stratified k-fold calibration of ``vs_thd`` (see the module docstring).
 
     Parameters
@@ -84,10 +84,12 @@ def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, se
         Annotated visited.
     folds, repeats, seed : int
     visitation_conf : dict, optional
-        The visitation settings (``mode``, ``min_dwell_s``, ``min_inside_s``) the held-out
-        folds are classified with; ``vs_thd`` in it is ignored.
+        The visitation settings (``mode``, ``min_dwell_s``, ``min_inside_s``,
+        ``min_near_score``) the held-out folds are classified with; ``vs_thd`` in it is ignored.
     inside : (n,) float, optional
         Their times inside the calyx, s (needed in mode "inside").
+    near : (n,) float, optional
+        Their near scores, 0..1 (needed in mode "near").
 
     Returns
     -------
@@ -97,6 +99,7 @@ def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, se
     scores = np.asarray(scores, float)
     dwell = np.asarray(dwell, float)
     inside = None if inside is None else np.asarray(inside, float)
+    near = None if near is None else np.asarray(near, float)
     truth = np.asarray(truth, bool)
     n_pos, n_neg = int(truth.sum()), int((~truth).sum())
     if folds < 2 or repeats < 1:
@@ -121,7 +124,8 @@ def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, se
             thd = 0.5 * (tr_pos.mean() + tr_neg.mean())
             thresholds.append(thd)
             pred[test] = classify(scores[test], dwell[test], {**conf, "vs_thd": thd},
-                                  None if inside is None else inside[test])
+                                  None if inside is None else inside[test],
+                                  None if near is None else near[test])
             pred_paper[test] = classify(scores[test], dwell[test],
                                         {**conf, "vs_thd": thd, "mode": "paper"})
         acc.append(float((pred == truth).mean()))
@@ -136,33 +140,33 @@ def cross_validate(scores, dwell, truth, *, folds: int = 5, repeats: int = 5, se
             "mean_score_visited": float(scores[truth].mean()),
             "mean_score_missed": float(scores[~truth].mean()),
             "mode": conf.get("mode"), "min_dwell_s": conf.get("min_dwell_s"),
-            "min_inside_s": conf.get("min_inside_s"),
+            "min_inside_s": conf.get("min_inside_s"), "min_near_score": conf.get("min_near_score"),
             "accuracy": {"mean": mean, "ci95": ci, "per_repeat": acc},
             "accuracy_paper_mode": {"mean": mean_p, "ci95": ci_p, "per_repeat": acc_paper}}
 
 
 def annotated_scores(tables: dict, annotations: str | os.PathLike):
-    """Scores, dwell times, times inside and annotations of every annotated calyx.
+    """Scores, dwell times, times inside, near scores and annotations of every annotated calyx.
 
     Parameters
     ----------
     tables : dict video_id -> pyarrow.Table
-        Visitation tables (``calyx_id``, ``score``, ``dwell_s``, ``inside_s``) of the
-        annotated videos.
+        Visitation tables (``calyx_id``, ``score``, ``dwell_s``, ``inside_s``, ``near_score``)
+        of the annotated videos.
     annotations : path-like
         The annotation sheet (``video_id``, ``calyx_label``, ``visited``).
 
     Returns
     -------
-    scores (n,) float, dwell (n,) float, inside (n,) float, truth (n,) bool
+    scores (n,) float, dwell (n,) float, inside (n,) float, near (n,) float, truth (n,) bool
     """
     rows = read_annotations(annotations)
-    scores, dwell, inside, truth = [], [], [], []
+    scores, dwell, inside, near, truth = [], [], [], [], []
     for video, table in tables.items():
-        by_calyx = {int(c): (s, d, i) for c, s, d, i in zip(table["calyx_id"].to_pylist(),
-                                                            table["score"].to_pylist(),
-                                                            table["dwell_s"].to_pylist(),
-                                                            table["inside_s"].to_pylist())}
+        by_calyx = {int(c): row for c, *row in zip(
+            table["calyx_id"].to_pylist(), table["score"].to_pylist(),
+            table["dwell_s"].to_pylist(), table["inside_s"].to_pylist(),
+            table["near_score"].to_pylist())}
         for r in rows:
             if r["video_id"] != video:
                 continue
@@ -172,9 +176,10 @@ def annotated_scores(tables: dict, annotations: str | os.PathLike):
             scores.append(by_calyx[r["calyx_id"]][0])
             dwell.append(by_calyx[r["calyx_id"]][1])
             inside.append(by_calyx[r["calyx_id"]][2])
+            near.append(by_calyx[r["calyx_id"]][3])
             truth.append(r["visited"])
     return (np.asarray(scores, float), np.asarray(dwell, float), np.asarray(inside, float),
-            np.asarray(truth, bool))
+            np.asarray(near, float), np.asarray(truth, bool))
 
 
 def thresholds_main(inputs: dict[str, dict], annotations: str | os.PathLike, out_json: str | os.PathLike,
@@ -206,14 +211,14 @@ def thresholds_main(inputs: dict[str, dict], annotations: str | os.PathLike, out
         tables[video] = vis.visitation_table(pq.read_table(paths["visibility"]),
                                              pq.read_table(paths["poses"]),
                                              pq.read_table(paths["calyces"]), video, vconf)
-    scores, dwell, inside, truth = annotated_scores(tables, annotations)
+    scores, dwell, inside, near, truth = annotated_scores(tables, annotations)
     if len(truth) == 0:
         raise ValueError(f"{annotations}: no annotated calyx of the query videos "
                          f"({', '.join(sorted(inputs)) or 'none'}); set visitation.vs_thd to a "
                          f"number instead of auto")
     out = cross_validate(scores, dwell, truth, folds=int(conf["folds"]),
                          repeats=int(conf["repeats"]), seed=int(conf["seed"]),
-                         visitation_conf=vconf, inside=inside)
+                         visitation_conf=vconf, inside=inside, near=near)
     out["videos"] = sorted(inputs)
     atomic_write_json(out_json, out)
     logger.info("%s: vs_thd %.3f +- %.3f over %d folds x %d repeats of %d calyces; accuracy "

@@ -33,7 +33,9 @@ One row per localized frame and calyx with at least one seen vertex (see
 ``interpolated`` (bool), ``camera_inside`` (bool): the scope tip is *inside* this calyx, i.e.
 of ``surround_rays`` rays cast from the camera centre in all directions, more first hit this
 calyx's wall than any other calyx's, and more than ``min_surround_share`` of them
-(:meth:`MeshIndex.enclosing_calyx`). A frame whose camera is inside a calyx it saw nothing of
+(:meth:`MeshIndex.enclosing_calyx`); ``near_vertices`` (list<int32>): those of ``vertices``
+no farther than ``near_mm`` from the camera centre, the part of the calyx seen at close range
+(visitation mode ``near``). A frame whose camera is inside a calyx it saw nothing of
 still gets that calyx's row (``n_seen`` 0). A localized frame that saw no calyx and is in none
 has no row; the poses table says which frames were localized. Schema metadata (JSON values):
 ``conf``, ``camera``, ``n_frames``, ``n_localized``, ``n_outside`` (localized poses whose camera centre is outside the
@@ -101,6 +103,10 @@ DEFAULT_CONF = {
     # camera is inside the calyx whose wall most of them, and more than this share, hit first
     "surround_rays": 64,
     "min_surround_share": 0.4,
+    # near_vertices: seen vertices within this distance of the camera centre, mm. A scope that
+    # explores a calyx sees most of its wall from closer than this; one that glances in from
+    # the mouth sees the far wall from 10-25 mm (docs/tuning.md)
+    "near_mm": 10.0,
 }
 
 # Fixed, non-axis-aligned directions of the inside test (a marching-cubes mesh has many faces
@@ -509,44 +515,51 @@ def visibility_table(index: MeshIndex, camera: Camera, mask: np.ndarray | None,
                        "(localization should have rejected them)", n_outside, n)
     cols: dict[str, list] = {k: [] for k in VISIBILITY_SCHEMA.names}
     step = max(1, n // 10)
+    near_mm = float(conf["near_mm"])
     for i in range(n):
         seen = seen_vertices(index, camera, R[i], t[i], mask, int(conf["grid_step_px"]),
                              float(conf["max_view_depth_mm"]), conf["mark"])
         lab = index.vertex_labels[seen]
         keep = is_calyx[lab]
         seen, lab = seen[keep], lab[keep]
-        parts: dict[int, np.ndarray] = {}
+        near = np.linalg.norm(index.vertices[seen] - centres[i], axis=1) <= near_mm
+        parts: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         if len(seen):
             order = np.argsort(lab, kind="stable")           # seen is ascending: stays so
-            seen, lab = seen[order], lab[order]
+            seen, lab, near = seen[order], lab[order], near[order]
             ids, starts = np.unique(lab, return_index=True)
-            parts = {int(cid): part for cid, part in zip(ids, np.split(seen, starts[1:]))}
+            parts = {int(cid): (part, part[close]) for cid, part, close in
+                     zip(ids, np.split(seen, starts[1:]), np.split(near, starts[1:]))}
         if enclosing[i] >= 0 and int(enclosing[i]) not in parts:
-            parts[int(enclosing[i])] = np.zeros(0, np.int64)
+            parts[int(enclosing[i])] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
         for cid in sorted(parts):
             cols["frame"].append(int(frame[i]))
             cols["t_s"].append(float(t_s[i]))
             cols["calyx_id"].append(cid)
-            cols["n_seen"].append(len(parts[cid]))
-            cols["vertices"].append(parts[cid].astype(np.int32))
+            cols["n_seen"].append(len(parts[cid][0]))
+            cols["vertices"].append(parts[cid][0].astype(np.int32))
             cols["interpolated"].append(bool(interp[i]))
             cols["camera_inside"].append(cid == int(enclosing[i]))
+            cols["near_vertices"].append(parts[cid][1].astype(np.int32))
         if (i + 1) % step == 0 or i + 1 == n:
             logger.info("visibility: %d/%d localized frames (%.0f %%)", i + 1, n,
                         100.0 * (i + 1) / n)
     meta = {"conf": conf, "camera": camera.to_dict(), "n_frames": int(poses.num_rows),
             "n_localized": int(n), "n_outside": n_outside,
             "mesh": index.ply_path.name, "n_mesh_vertices": int(index.n_vertices)}
-    vert_arr = pa.ListArray.from_arrays(
-        pa.array(np.cumsum([0] + [len(v) for v in cols["vertices"]]), pa.int32()),
-        pa.array(np.concatenate(cols["vertices"]) if cols["vertices"] else
-                 np.zeros(0, np.int32), pa.int32()))
     arrays = [pa.array(cols["frame"], pa.int64()), pa.array(cols["t_s"], pa.float64()),
               pa.array(cols["calyx_id"], pa.int32()), pa.array(cols["n_seen"], pa.int32()),
-              vert_arr, pa.array(cols["interpolated"], pa.bool_()),
-              pa.array(cols["camera_inside"], pa.bool_())]
+              _list_array(cols["vertices"]), pa.array(cols["interpolated"], pa.bool_()),
+              pa.array(cols["camera_inside"], pa.bool_()), _list_array(cols["near_vertices"])]
     schema = VISIBILITY_SCHEMA.with_metadata({k: json.dumps(v) for k, v in meta.items()})
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _list_array(lists: list[np.ndarray]) -> pa.ListArray:
+    """A list<int32> column from int32 arrays, one per row."""
+    return pa.ListArray.from_arrays(
+        pa.array(np.cumsum([0] + [len(v) for v in lists]), pa.int32()),
+        pa.array(np.concatenate(lists) if lists else np.zeros(0, np.int32), pa.int32()))
 
 
 def load_camera_and_mask(intrinsics_json: str | os.PathLike,
@@ -657,6 +670,8 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--mark", choices=["triangle", "nearest"], default=DEFAULT_CONF["mark"])
     p.add_argument("--surround-rays", type=int, default=DEFAULT_CONF["surround_rays"])
     p.add_argument("--min-surround-share", type=float, default=DEFAULT_CONF["min_surround_share"])
+    p.add_argument("--near-mm", type=float, default=DEFAULT_CONF["near_mm"],
+                   help="seen vertices within this distance of the camera count as seen close up")
     return p
 
 
@@ -664,7 +679,7 @@ def run(args: argparse.Namespace) -> int:
     """Run ``calyxcheck visibility`` from parsed :func:`add_arguments` arguments."""
     conf = {"grid_step_px": args.grid_step_px, "max_view_depth_mm": args.max_view_depth_mm,
             "mark": args.mark, "surround_rays": args.surround_rays,
-            "min_surround_share": args.min_surround_share}
+            "min_surround_share": args.min_surround_share, "near_mm": args.near_mm}
     d = Path(args.mesh_dir)
     table = visibility_main(args.poses, d / "ct_mesh.ply", d / "vertex_labels.parquet",
                             d / "calyces.parquet", args.intrinsics, args.mask, args.out, conf)

@@ -21,13 +21,22 @@ For one query video and every calyx of the phantom (``calyces.parquet``):
     Time the scope tip was *inside* the calyx: the localized frames whose camera centre the
     visibility stage found enclosed by the calyx's wall (``camera_inside``), one frame
     interval each, as for ``dwell_s``.
+``near_score``
+    The score counting only the vertices seen from close range: ``|union of near_vertices| /
+    n_vertices``, where the visibility stage's ``near_vertices`` are the seen vertices within
+    ``near_mm`` (10 mm) of the camera centre.
 ``visited``
-    ``score > vs_thd``, and in ``mode="inside"`` (default) also ``inside_s >= min_inside_s``;
-    in ``mode="dwell"`` also ``dwell_s >= min_dwell_s`` instead. The paper's rule
-    (``mode="paper"``) is the score alone; its main failure was a brief glance into a calyx
-    counted as a visit. Time *in view* does not separate the two on every cohort (demo seed 3:
-    glances in view up to 3.7 s, visits as little as 1.8 s); time *inside* does, since a glance
-    never enters.
+    ``score > vs_thd``, and in ``mode="near"`` (default) also ``near_score >=
+    min_near_score``; in ``mode="inside"`` also ``inside_s >= min_inside_s`` instead, in
+    ``mode="dwell"`` ``dwell_s >= min_dwell_s``. The paper's rule (``mode="paper"``) is the
+    score alone; its main failure was a brief glance into a calyx, which the human annotators
+    marked missed, counted as a visit, and it proposed the scope's trajectory as the remedy.
+    Time *in view* does not separate the two on every cohort (demo seed 3: glances in view up
+    to 3.7 s, visits as little as 1.8 s). Time *inside* does in calyces behind a narrow
+    infundibulum, but not where the infundibulum is wider than its calyx (a scope at the
+    mouth is already "inside") or where the calyx is a shallow cup (a scope exploring it stays
+    at the mouth). A calyx explored was seen close up; one glanced at was seen from its mouth,
+    its far wall 10-25 mm away (docs/tuning.md gives the figures).
 
 With ``use_interpolated=False`` the frames whose pose the localization interpolated (rather
 than estimated) are left out of all of the above.
@@ -36,7 +45,7 @@ Output ``visitation/{video}.parquet`` (:data:`VISITATION_SCHEMA`): one row per c
 order of ``calyces.parquet``: ``video_id`` (string), ``calyx_id`` (int32), ``calyx_name``
 (string), ``n_vertices`` (int64), ``score`` (float64), ``dwell_s`` (float64), ``first_seen_s``
 (float64, null when never in view), ``n_frames_in_view`` (int32), ``visited`` (bool),
-``inside_s`` (float64). Schema
+``inside_s`` (float64), ``near_score`` (float64). Schema
 metadata (JSON values): ``conf``, ``frame_interval_s``, ``n_frames``, ``n_frames_used``,
 ``visibility``, ``poses``, ``calyces``.
 """
@@ -88,13 +97,19 @@ DEFAULT_CONF = {
     # mode "inside": also inside the calyx at least this long, s. On demo seeds 1 and 3 (88
     # annotated calyces, localized poses) glances had <= 0.33 s inside, visits >= 1.0 s.
     "min_inside_s": 0.7,
-    # "paper": score only; "dwell": score and time in view; "inside": score and time inside
-    "mode": "inside",
+    # mode "near": also seen this share of the calyx from within the visibility stage's
+    # near_mm. On five generated cohorts (252 annotated calyces: demo seed 7 and the varied
+    # kidneys of seeds 101, 103, 104, and one in the real pcnl segmentation) visits' 5th
+    # percentile was 0.85 and no glance or skip reached 0.51; 0.55-0.75 all gave 249/252.
+    "min_near_score": 0.65,
+    # "paper": score only; "dwell": score and time in view; "inside": score and time inside;
+    # "near": score and share seen close up
+    "mode": "near",
     "use_interpolated": True,  # count frames whose pose was interpolated by the localization
 }
-_MODES = ("paper", "dwell", "inside")
+_MODES = ("paper", "dwell", "inside", "near")
 
-def classify(scores, dwell, conf: dict | None = None, inside=None) -> np.ndarray:
+def classify(scores, dwell, conf: dict | None = None, inside=None, near=None) -> np.ndarray:
     """Visited or missed, from visitation scores, dwell times and times inside.
 
     Parameters
@@ -109,12 +124,15 @@ def classify(scores, dwell, conf: dict | None = None, inside=None) -> np.ndarray
         thresholds.
     inside : (n,) float, optional
         Times inside the calyx, s; needed in mode "inside".
+    near : (n,) float, optional
+        Near scores (share seen close up, 0..1); needed in mode "near".
 
     Returns
     -------
     (n,) bool
         ``scores > vs_thd``, and ``dwell >= min_dwell_s`` too in mode "dwell",
-        ``inside >= min_inside_s`` in mode "inside".
+        ``inside >= min_inside_s`` in mode "inside", ``near >= min_near_score`` in mode
+        "near".
     """
     conf = merge_conf(DEFAULT_CONF, conf, "visitation")
     if conf["mode"] not in _MODES:
@@ -130,6 +148,11 @@ def classify(scores, dwell, conf: dict | None = None, inside=None) -> np.ndarray
             raise ValueError("visitation mode 'inside' needs the times inside each calyx")
         inside = np.broadcast_to(np.asarray(inside, np.float64), scores.shape)
         visited &= inside >= float(conf["min_inside_s"])
+    elif conf["mode"] == "near":
+        if near is None:
+            raise ValueError("visitation mode 'near' needs the near scores of each calyx")
+        near = np.broadcast_to(np.asarray(near, np.float64), scores.shape)
+        visited &= near >= float(conf["min_near_score"])
     return visited
 
 
@@ -142,11 +165,13 @@ def frame_interval_s(poses: pa.Table) -> float:
 
 
 def _check_visibility(vis: pa.Table, name) -> pa.Table:
-    if "camera_inside" not in vis.column_names and set(VISIBILITY_SCHEMA.names) - {
-            "camera_inside"} <= set(vis.column_names):
-        raise ValueError(f"{name}: no column 'camera_inside': it was written by an older "
-                         "version of the visibility stage; run that stage again (remove the "
-                         "file, or snakemake --forcerun visibility)")
+    # columns added after the first release: their absence means an older visibility stage
+    for late in ("camera_inside", "near_vertices"):
+        if late not in vis.column_names and {"frame", "calyx_id", "vertices"} <= set(
+                vis.column_names):
+            raise ValueError(f"{name}: no column {late!r}: it was written by an older version "
+                             "of the visibility stage; run that stage again (remove the file, "
+                             "or snakemake --forcerun visibility)")
     require_columns(vis, VISIBILITY_SCHEMA.names, name)
     try:
         return pa.table({f.name: vis[f.name].cast(f.type) for f in VISIBILITY_SCHEMA})
@@ -217,10 +242,12 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
     n_seen = visibility["n_seen"].to_numpy(zero_copy_only=False)
     cam_inside = visibility["camera_inside"].fill_null(False).to_numpy(zero_copy_only=False)
     vertices = visibility["vertices"]
+    near_vertices = visibility["near_vertices"]
 
     score = np.zeros(len(ids))
     dwell = np.zeros(len(ids))
     inside = np.zeros(len(ids))
+    near = np.zeros(len(ids))
     n_in_view = np.zeros(len(ids), np.int32)
     first: list[float | None] = [None] * len(ids)
     for k, (cid, nv) in enumerate(zip(ids, n_vert)):
@@ -229,6 +256,8 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
             continue
         seen = pc.list_flatten(vertices.take(pa.array(rows))).to_numpy()
         score[k] = len(np.unique(seen)) / nv
+        close = pc.list_flatten(near_vertices.take(pa.array(rows))).to_numpy()
+        near[k] = len(np.unique(close)) / nv
         inside[k] = int(cam_inside[rows].sum()) * dt
         in_view = rows[n_seen[rows] / nv >= float(conf["min_view_share"])]
         n_in_view[k] = len(in_view)
@@ -240,14 +269,15 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
         raise ValueError(f"{names['visibility']}: calyx {int(ids[k])} has more distinct seen "
                          f"vertices than {names['calyces']} gives it ({n_vert[k]}): the files "
                          "come from different meshes")
-    visited = classify(score, dwell, conf, inside)
+    visited = classify(score, dwell, conf, inside, near)
     meta = {"conf": conf, "frame_interval_s": dt, "n_frames": int(poses.num_rows),
             "n_frames_used": int(frames_used), **{k: str(v) for k, v in names.items()}}
     arrays = [pa.array([str(video_id)] * len(ids), pa.string()), pa.array(ids, pa.int32()),
               pa.array(cal_names, pa.string()), pa.array(n_vert, pa.int64()),
               pa.array(score, pa.float64()), pa.array(dwell, pa.float64()),
               pa.array(first, pa.float64()), pa.array(n_in_view, pa.int32()),
-              pa.array(visited, pa.bool_()), pa.array(inside, pa.float64())]
+              pa.array(visited, pa.bool_()), pa.array(inside, pa.float64()),
+              pa.array(near, pa.float64())]
     schema = VISITATION_SCHEMA.with_metadata({k: json.dumps(v) for k, v in meta.items()})
     return pa.Table.from_arrays(arrays, schema=schema)
 
@@ -314,6 +344,7 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--min-view-share", type=float, default=DEFAULT_CONF["min_view_share"])
     p.add_argument("--min-dwell-s", type=float, default=DEFAULT_CONF["min_dwell_s"])
     p.add_argument("--min-inside-s", type=float, default=DEFAULT_CONF["min_inside_s"])
+    p.add_argument("--min-near-score", type=float, default=DEFAULT_CONF["min_near_score"])
     p.add_argument("--mode", choices=list(_MODES), default=DEFAULT_CONF["mode"])
     p.add_argument("--no-interpolated", action="store_true",
                    help="leave out frames whose pose was interpolated")
@@ -323,7 +354,8 @@ def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Run ``calyxcheck visitation`` from parsed :func:`add_arguments` arguments."""
     conf = {"vs_thd": args.vs_thd, "min_view_share": args.min_view_share,
-            "min_dwell_s": args.min_dwell_s, "min_inside_s": args.min_inside_s, "mode": args.mode,
+            "min_dwell_s": args.min_dwell_s, "min_inside_s": args.min_inside_s,
+            "min_near_score": args.min_near_score, "mode": args.mode,
             "use_interpolated": not args.no_interpolated}
     table = visitation_main(args.visibility, args.poses, args.calyces, args.video_id, args.out, conf)
     for row in table.to_pylist():

@@ -54,14 +54,14 @@ def write_poses(path: Path, n: int, step_mm: float, localized=None) -> Path:
 def write_visitation(path: Path, video: str, visited: dict[int, bool], first: dict[int, float]):
     rows = {"video_id": [], "calyx_id": [], "calyx_name": [], "n_vertices": [], "score": [],
             "dwell_s": [], "first_seen_s": [], "n_frames_in_view": [], "visited": [],
-            "inside_s": []}
+            "inside_s": [], "near_score": []}
     for cid, name, nv in CALYCES:
         v = visited[cid]
         for k, val in (("video_id", video), ("calyx_id", cid), ("calyx_name", name),
                        ("n_vertices", nv), ("score", 0.9 if v else 0.2),
                        ("dwell_s", 4.0 if v else 0.5), ("first_seen_s", first.get(cid)),
                        ("n_frames_in_view", 20 if v else 2), ("visited", v),
-                       ("inside_s", 2.0 if v else 0.0)):
+                       ("inside_s", 2.0 if v else 0.0), ("near_score", 0.9 if v else 0.1)):
             rows[k].append(val)
     pq.write_table(pa.table(rows, schema=VISITATION_SCHEMA), path)
 

@@ -93,6 +93,7 @@ def _visibility(index: MeshIndex) -> pa.Table:
             cols["vertices"].append(seen.tolist())
             cols["interpolated"].append(f in INTERPOLATED)
             cols["camera_inside"].append(False)
+            cols["near_vertices"].append(seen.tolist())
     meta = {"conf": json.dumps({"grid_step_px": 4, "max_view_depth_mm": 30.0,
                                 "mark": "triangle"})}
     return pa.table({f.name: pa.array(cols[f.name], f.type) for f in VISIBILITY_SCHEMA},
@@ -153,7 +154,8 @@ def test_calyx_states_of_planted_rows():
                       "first_seen_s": [None] * len(rows),
                       "n_frames_in_view": pa.array(cols["n_frames_in_view"], pa.int32()),
                       "visited": list(cols["visited"]),
-                      "inside_s": [0.0] * len(rows)}, schema=VISITATION_SCHEMA)
+                      "inside_s": [0.0] * len(rows), "near_score": list(cols["score"])},
+                     schema=VISITATION_SCHEMA)
     assert calyx_states(table) == {1: "visited", 2: "glanced", 3: "glanced", 4: "glanced",
                                    5: "missed", 6: "missed"}
     # a stricter score threshold in the table's own conf turns the score-only glance missed
@@ -260,7 +262,8 @@ def test_timeline_underlines_the_frames_with_the_scope_inside(world):
     inside = [cid == VISITED and f in (5, 6) for f, cid in zip(cols["frame"], cols["calyx_id"])]
     cols["camera_inside"] = inside
     for k, v in (("frame", 9), ("t_s", 9 * DT), ("calyx_id", VISITED), ("n_seen", 0),
-                 ("vertices", []), ("interpolated", False), ("camera_inside", True)):
+                 ("vertices", []), ("interpolated", False), ("camera_inside", True),
+                 ("near_vertices", [])):
         cols[k].append(v)
     vis = pa.table({f.name: pa.array(cols[f.name], f.type) for f in vis.schema},
                    schema=vis.schema)

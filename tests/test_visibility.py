@@ -210,7 +210,13 @@ def test_visibility_table_follows_the_contract(world, index, run_main):
         assert r["vertices"] == sorted(set(r["vertices"]))
         assert (index.vertex_labels[r["vertices"]] == r["calyx_id"]).all()
         assert r["t_s"] == t_of[r["frame"]] and r["interpolated"] == interp_of[r["frame"]]
+        # seen close up: exactly the seen vertices within near_mm of the camera centre
+        d = np.linalg.norm(index.vertices[r["vertices"]] - centre[r["frame"]], axis=1)
+        near = np.asarray(r["vertices"], np.int64)[d <= DEFAULT_CONF["near_mm"]]
+        assert r["near_vertices"] == near.tolist()
     assert any(r["interpolated"] for r in rows)
+    n_near = sum(len(r["near_vertices"]) for r in rows)
+    assert 0 < n_near < sum(r["n_seen"] for r in rows)       # some seen close, some farther
     inside_frames = {r["frame"] for r in rows if r["camera_inside"]}
     assert inside_frames == {f for f in frames[loc].tolist() if enclosing[f] >= 0} != set()
     # the same as the per-frame function for one frame

@@ -71,11 +71,16 @@ def test_visited_calyx_scores_high_skipped_ones_zero_and_a_glance_is_brief(world
     # the visit's view time is at least the time the camera spends inside it
     inside_s = (traj.in_calyx == world["visit"]).sum() / traj.fps
     assert visit["dwell_s"] > 0.5 * inside_s
-    # time inside (default mode): measured visit 2.2 s of the anatomy's 2.97 s (its mouth and
-    # the unlocalized frames are not counted), glance 0: the default rule calls it missed
+    # time inside: measured visit 2.2 s of the anatomy's 2.97 s (its mouth and the unlocalized
+    # frames are not counted), glance 0
     assert 0.6 * inside_s <= visit["inside_s"] <= inside_s + DT
     assert glance["inside_s"] < DEFAULT_CONF["min_inside_s"] <= visit["inside_s"]
-    assert not glance["visited"] and all(rows[s]["inside_s"] == 0.0 for s in skips)
+    assert all(rows[s]["inside_s"] == 0.0 for s in skips)
+    # seen close up (default mode): measured visit 0.94 (all it saw), glance 0.25: the default
+    # rule calls the glance missed
+    assert glance["near_score"] < DEFAULT_CONF["min_near_score"] <= visit["near_score"]
+    assert visit["near_score"] <= visit["score"] and glance["near_score"] <= glance["score"]
+    assert not glance["visited"] and all(rows[s]["near_score"] == 0.0 for s in skips)
 
 
 def test_visitation_table_follows_the_contract(world, tmp_path):
@@ -85,7 +90,7 @@ def test_visitation_table_follows_the_contract(world, tmp_path):
     assert read.schema.remove_metadata() == VISITATION_SCHEMA
     assert read.column_names == ["video_id", "calyx_id", "calyx_name", "n_vertices", "score",
                                  "dwell_s", "first_seen_s", "n_frames_in_view", "visited",
-                                 "inside_s"]
+                                 "inside_s", "near_score"]
     calyces = pq.read_table(world["mesh"]["calyces"])
     assert read["calyx_id"].to_pylist() == calyces["calyx_id"].to_pylist()   # every calyx
     assert read["calyx_name"].to_pylist() == calyces["name"].to_pylist()
@@ -101,6 +106,9 @@ def test_visitation_table_follows_the_contract(world, tmp_path):
         seen = [v for row in vis.to_pylist() if row["calyx_id"] == r["calyx_id"]
                 for v in row["vertices"]]
         assert r["score"] == pytest.approx(len(set(seen)) / r["n_vertices"])
+        near = [v for row in vis.to_pylist() if row["calyx_id"] == r["calyx_id"]
+                for v in row["near_vertices"]]
+        assert r["near_score"] == pytest.approx(len(set(near)) / r["n_vertices"])
 
 
 def test_interpolated_frames_are_left_out_on_request(world, tmp_path):
@@ -124,21 +132,23 @@ def test_interpolated_frames_are_left_out_on_request(world, tmp_path):
 # ----------------------------------------------------------------------------- constructed
 def constructed(seen: dict[int, list[tuple[int, list[int]]]], n_frames: int = 40,
                 dt: float = 0.1, interpolated: set[int] = frozenset(),
-                inside: dict[int, set[int]] | None = None):
+                inside: dict[int, set[int]] | None = None, near: dict[int, int] | None = None):
     """Visibility, poses and calyx tables of a made-up video.
 
     ``seen``: calyx id -> [(frame, vertex ids)]; calyx ids 10 and 20 have 100 vertices each,
     30 has 50. ``inside``: calyx id -> the frames whose camera is inside it (they must be among
-    its ``seen`` frames). Frames are ``0 .. n_frames - 1`` at ``dt`` seconds; the odd ones from
+    its ``seen`` frames). ``near``: calyx id -> vertex id below which its seen vertices are
+    also seen close up (default: none is). Frames are ``0 .. n_frames - 1`` at ``dt`` seconds; the odd ones from
     30 on are not localized (they leave the median frame interval at ``dt``).
     """
-    inside = inside or {}
+    inside, near = inside or {}, near or {}
     rows = []
     for cid, frames in seen.items():
         for f, verts in frames:
             rows.append({"frame": f, "t_s": f * dt, "calyx_id": cid, "n_seen": len(verts),
                          "vertices": sorted(verts), "interpolated": f in interpolated,
-                         "camera_inside": f in inside.get(cid, set())})
+                         "camera_inside": f in inside.get(cid, set()),
+                         "near_vertices": sorted(v for v in verts if v < near.get(cid, 0))})
     rows.sort(key=lambda r: (r["frame"], r["calyx_id"]))
     vis = pa.Table.from_pylist(rows, schema=VISIBILITY_SCHEMA)
     frame = np.arange(n_frames)
@@ -201,6 +211,31 @@ def test_inside_mode_rejects_a_long_look_from_the_mouth_and_keeps_a_short_visit(
         visitation_table(vis.drop_columns(["camera_inside"]), poses, calyces, "v", base)
 
 
+def test_near_mode_tells_a_look_from_the_mouth_from_exploring_a_shallow_cup():
+    # calyx 10: behind a mouth wider than itself, looked into for 2 s; the camera at the mouth
+    # counts as inside, and 70 % of the wall is seen, all of it from afar (10 % close up).
+    # calyx 20: a shallow cup explored from its mouth, never "inside", 90 % seen, 80 % close up
+    seen = {10: [(f, list(range(70))) for f in range(0, 20)],
+            20: [(f, list(range(10 * (f - 20), 10 * (f - 20) + 30))) for f in range(20, 27)]}
+    vis, poses, calyces = constructed(seen, inside={10: set(range(0, 20))},
+                                      near={10: 10, 20: 80})
+    base = {"min_inside_s": 0.5, "min_near_score": 0.65}
+    inside = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "mode": "inside"}))
+    near = rows_by_calyx(visitation_table(vis, poses, calyces, "v", {**base, "mode": "near"}))
+    assert inside[10]["visited"] and not inside[20]["visited"]
+    assert not near[10]["visited"] and near[20]["visited"]
+    assert near[10]["near_score"] == pytest.approx(0.1)
+    assert near[20]["score"] == pytest.approx(0.9) and near[20]["near_score"] == pytest.approx(0.8)
+    assert near[30]["near_score"] == 0.0 and not near[30]["visited"]
+    # seen close up but too little of it in all: the score rule still applies
+    low = rows_by_calyx(visitation_table(vis, poses, calyces, "v",
+                                         {**base, "mode": "near", "vs_thd": 0.95}))
+    assert not low[20]["visited"]
+    # a visibility table written before the column existed is refused with the remedy
+    with pytest.raises(ValueError, match="near_vertices.*older version.*visibility"):
+        visitation_table(vis.drop_columns(["near_vertices"]), poses, calyces, "v", base)
+
+
 def test_classify_thresholds():
     scores = np.array([0.45, 0.46, 0.9, 0.9, 0.1])
     dwell = np.array([5.0, 5.0, 0.5, 0.49, 9.0])
@@ -209,9 +244,14 @@ def test_classify_thresholds():
         [False, True, True, False, False]
     assert classify(scores, dwell, {"mode": "paper"}).tolist() == [False, True, True, True, False]
     assert classify(scores, dwell, {"mode": "dwell", "vs_thd": 0.05, "min_dwell_s": 0.0}).all()
-    assert classify(scores, dwell, {}, inside).tolist() == [False, True, False, True, False]
+    assert classify(scores, dwell, {"mode": "inside"}, inside).tolist() == \
+        [False, True, False, True, False]
+    near = np.array([1.0, 0.65, 0.64, 0.9, 1.0])
+    assert classify(scores, dwell, {}, inside, near).tolist() == [False, True, False, True, False]
     with pytest.raises(ValueError, match="needs the times inside"):
         classify(scores, dwell, {"mode": "inside"})
+    with pytest.raises(ValueError, match="needs the near scores"):
+        classify(scores, dwell, {}, inside)
     with pytest.raises(ValueError, match="mode"):
         classify(scores, dwell, {"mode": "both"})
     with pytest.raises(ValueError, match="unknown visitation settings: vs_thr"):

@@ -1,10 +1,10 @@
 """Classification errors of each visitation mode on a finished run with annotations (not CI).
 
 For every query video with visibility and poses: the paper's rule (score > vs_thd), the
-dwell-aware rule (time in view), the inside rule (time with the scope inside the calyx; the
-default), and each with and without the gap-bridged (interpolated) frames, all against the
-expert annotations. Prints one line per mode with the
-errors split into missed visits and glances or skips counted as visits.
+dwell-aware rule (time in view), the inside rule (time with the scope inside the calyx), the
+near rule (share of the calyx seen close up; the default), and each with and without the
+gap-bridged (interpolated) frames, all against the expert annotations. Prints one line per
+mode with the errors split into missed visits and glances or skips counted as visits.
 
     .venv/bin/python tools/eval_modes.py results/demo data/demo/annotations.tsv
 """
@@ -26,6 +26,8 @@ MODES = {
     "dwell-aware, no gap bridging": {"mode": "dwell", "use_interpolated": False},
     "inside": {"mode": "inside"},
     "inside, no gap bridging": {"mode": "inside", "use_interpolated": False},
+    "near (seen close up)": {"mode": "near"},
+    "near, no gap bridging": {"mode": "near", "use_interpolated": False},
 }
 
 
@@ -57,7 +59,8 @@ def main(results: Path, annotations: Path) -> int:
                     wrong_missed += visited
                     wrong_visited += not visited
                     detail.append(f"{v}:{row['calyx_id']}({intent}, score {row['score']:.2f}, "
-                                  f"dwell {row['dwell_s']:.1f} s, inside {row['inside_s']:.1f} s)")
+                                  f"dwell {row['dwell_s']:.1f} s, inside {row['inside_s']:.1f} s, "
+                                  f"near {row['near_score']:.2f})")
         err = wrong_missed + wrong_visited
         print(f"{name:<30} {n - err}/{n} correct ({100 * (n - err) / max(n, 1):.1f} %): "
               f"{wrong_missed} visits missed, {wrong_visited} non-visits counted"

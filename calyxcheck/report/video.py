@@ -25,8 +25,9 @@ What the per-video picture (:func:`video_report`, written by :func:`video_report
   min_view_share``, the visitation stage's rule, read from the visitation table's ``conf``
   metadata; default 0.1) and lightly tinted where some of it was seen but less than that; a
   dark underline (the row's bottom quarter) marks the frames with the scope tip inside the
-  calyx (visibility ``camera_inside``). The calyx's score and the time its visitation rule
-  uses (``inside_s`` in mode ``inside``, else ``dwell_s``) are at the right. A last row shows
+  calyx (visibility ``camera_inside``). The calyx's score and what its visitation rule
+  uses besides (``near_score`` in mode ``near``, ``inside_s`` in mode ``inside``, else
+  ``dwell_s``) are at the right. A last row shows
   the frames whose pose was
   estimated (dark), interpolated (light) or not localized (empty).
 
@@ -597,7 +598,7 @@ def _draw_timeline(canvas: np.ndarray, tl_top: int, poses: pa.Table, visibility:
     t1 = t0 + dt if len(t_all) == 0 else float(t_all[-1]) + dt
     name_w = max([_text_size(_ascii(names[c]), small)[0] for c in ids] + [
         _text_size("localized", small)[0]]) + 14
-    stats_w = _text_size("VS 0.00  000.0 s", small)[0] + 14
+    stats_w = max(_text_size(t, small)[0] for t in ("VS 0.00  000.0 s", "VS 0.00  near 0.00")) + 14
     tx0, tx1 = MARGIN_PX + name_w, width - MARGIN_PX - stats_w
 
     def xt(tt):
@@ -623,6 +624,7 @@ def _draw_timeline(canvas: np.ndarray, tl_top: int, poses: pa.Table, visibility:
                   if has_inside else np.zeros(len(vis_n), bool))
     strip_h = max(2, row_h // 4)         # the inside underline: the bottom quarter of the row
     show_inside = conf.get("mode") == "inside"
+    show_near = conf.get("mode") == "near"
     rows_geo = {}
     for r, cid in enumerate(ids):
         y0 = tl_top + r * (row_h + row_gap)
@@ -648,10 +650,14 @@ def _draw_timeline(canvas: np.ndarray, tl_top: int, poses: pa.Table, visibility:
         _put(canvas, _ascii(names[cid]), (tx0 - 8 - tw, y1 - 3), small, INK_RGB)
         row = vis_rows[cid]
         score = row.get("score") or 0.0
-        # the time the visitation rule uses: inside the calyx (mode inside), else in view
-        secs = (row.get("inside_s") if show_inside else row.get("dwell_s")) or 0.0
-        _put(canvas, f"VS {score:.2f}  {secs:5.1f} s", (tx1 + 8, y1 - 3), small,
-             _mix(full, INK_RGB, 0.55))
+        # what the visitation rule uses besides the score: the share seen close up (mode
+        # near), the time inside the calyx (mode inside), else the time in view
+        if show_near:
+            stats = f"VS {score:.2f}  near {row.get('near_score') or 0.0:.2f}"
+        else:
+            secs = (row.get("inside_s") if show_inside else row.get("dwell_s")) or 0.0
+            stats = f"VS {score:.2f}  {secs:5.1f} s"
+        _put(canvas, stats, (tx1 + 8, y1 - 3), small, _mix(full, INK_RGB, 0.55))
     y0 = tl_top + len(ids) * (row_h + row_gap)
     y1 = y0 + row_h
     cv2.rectangle(canvas, (tx0, y0), (tx1 - 1, y1 - 1), _bgr((244, 244, 244)), -1)
@@ -726,6 +732,8 @@ def video_report_main(poses_parquet: str | os.PathLike, visitation_parquet: str 
         rule += f" and in view >= {float(conf['min_dwell_s']):g} s"
     elif conf.get("mode") == "inside":
         rule += f" and scope inside >= {float(conf['min_inside_s']):g} s"
+    elif conf.get("mode") == "near":
+        rule += f" and seen close up >= {float(conf['min_near_score']):g}"
     subtitle = (f"visited: {rule}   |   {int(loc.sum())} of {len(loc)} frames localized "
                 f"({int(interp.sum())} interpolated)")
     image = video_report(index, poses, visitation, visibility, title=title, subtitle=subtitle,

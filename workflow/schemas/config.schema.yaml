@@ -1118,6 +1118,15 @@ properties:
         exclusiveMinimum: 0
         maximum: 1
         default: 0.4
+      near_mm:
+        description: >-
+          Seen vertices within this distance of the camera centre (mm) are also recorded as
+          seen close up (column near_vertices; visitation mode `near`). Exploring a calyx shows
+          most of its wall from closer than this; a glance from its mouth sees the far wall from
+          10-25 mm.
+        type: number
+        exclusiveMinimum: 0
+        default: 10.0
 
   visitation:
     description: Stage 'visitation' -- per video and calyx, score, dwell time and visited.
@@ -1159,13 +1168,22 @@ properties:
         type: number
         minimum: 0
         default: 0.7
+      min_near_score:
+        description: >-
+          Mode `near` also needs this share of the calyx's vertices seen close up (within the
+          visibility stage's near_mm). Calibrate it on annotated videos of your own lab
+          (docs/tuning.md).
+        type: number
+        minimum: 0
+        maximum: 1
+        default: 0.65
       mode:
         description: >-
           `paper`: score only; `dwell`: score and time in view; `inside`: score and time with the
-          scope inside the calyx.
+          scope inside the calyx; `near`: score and the share of the calyx seen close up.
         type: string
-        enum: [paper, dwell, inside]
-        default: inside
+        enum: [paper, dwell, inside, near]
+        default: near
       use_interpolated:
         description: Count frames whose pose was interpolated by gap bridging.
         type: boolean
