@@ -4,10 +4,10 @@ The paper's protocol: repeated k-fold cross-validation over the annotated calyce
 repeats by default, seeded). In each fold the threshold is the midpoint of the mean visitation
 score of the calyces annotated *visited* and of those annotated *missed* in the training folds;
 the held-out fold is classified with it (by :func:`calyxcheck.visitation.classify`, so in the
-dwell-aware, inside and near modes their second rule applies too). Each repeat classifies every calyx
-once; its accuracy is one sample, and the accuracy is reported as the mean over repeats with a
-95 % confidence interval (Student t over the repeats). The threshold to use is the mean over all
-folds, reported with its standard deviation.
+dwell-aware, inside and near modes their second rule applies too). Each repeat classifies every
+calyx once; its accuracy is one sample, and the accuracy is reported as the mean over repeats
+with a 95 % confidence interval (Student t over the repeats). The threshold to use is the mean
+over all folds, reported with its standard deviation.
 
 Folds are stratified (each class spread evenly), so every training set holds both classes.
 

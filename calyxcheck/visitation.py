@@ -33,10 +33,10 @@ For one query video and every calyx of the phantom (``calyces.parquet``):
     marked missed, counted as a visit, and it proposed the scope's trajectory as the remedy.
     Time *in view* does not separate the two on every cohort (demo seed 3: glances in view up
     to 3.7 s, visits as little as 1.8 s). Time *inside* does in calyces behind a narrow
-    infundibulum, but not where the infundibulum is wider than its calyx (a scope at the
-    mouth is already "inside") or where the calyx is a shallow cup (a scope exploring it stays
-    at the mouth). A calyx explored was seen close up; one glanced at was seen from its mouth,
-    its far wall 10-25 mm away (docs/tuning.md gives the figures).
+    infundibulum, but not where a calyx opens wider than the branch it drains into (a scope at
+    its mouth is already "inside") or where the calyx is a shallow cup (a scope exploring it
+    stays at the mouth). A calyx explored was seen close up; one glanced at was seen from its
+    mouth, its far wall 10-25 mm away (docs/tuning.md gives the figures).
 
 With ``use_interpolated=False`` the frames whose pose the localization interpolated (rather
 than estimated) are left out of all of the above.
@@ -254,10 +254,9 @@ def visitation_table(visibility: pa.Table, poses: pa.Table, calyces: pa.Table, v
         rows = np.nonzero(vis_ids == cid)[0]
         if len(rows) == 0 or nv <= 0:
             continue
-        seen = pc.list_flatten(vertices.take(pa.array(rows))).to_numpy()
-        score[k] = len(np.unique(seen)) / nv
-        close = pc.list_flatten(near_vertices.take(pa.array(rows))).to_numpy()
-        near[k] = len(np.unique(close)) / nv
+        take = pa.array(rows)
+        score[k] = len(np.unique(pc.list_flatten(vertices.take(take)).to_numpy())) / nv
+        near[k] = len(np.unique(pc.list_flatten(near_vertices.take(take)).to_numpy())) / nv
         inside[k] = int(cam_inside[rows].sum()) * dt
         in_view = rows[n_seen[rows] / nv >= float(conf["min_view_share"])]
         n_in_view[k] = len(in_view)
