@@ -36,8 +36,9 @@ from calyxcheck.reconstruction import match_pairs
 from calyxcheck.synth.cohort import PRESETS
 from calyxcheck.synth.phantom import build_phantom
 from calyxcheck.synth.render import Scene, render_frame
-from calyxcheck.synth.saline import FRAME_EFFECTS, HARD_EFFECTS, Medium, Optics
+from calyxcheck.synth.saline import FRAME_EFFECTS, HARD_EFFECTS, OPTICS_EFFECTS, Medium, Optics
 from calyxcheck.synth.texture import WallTexture
+from calyxcheck.tables import QT_COLUMNS
 
 OFFSETS = (4, 8, 16)
 
@@ -61,7 +62,7 @@ def load_video(cohort: Path, summary: dict, video: str):
         raise SystemExit(f"{cohort}: {pid} is an external anatomy; this tool rebuilds generated ones")
     ph = build_phantom(int(ph_info["seed"]), PRESETS[summary["preset"]].anatomy)
     t = pq.read_table(cohort / "ground_truth" / "poses" / f"{video}.parquet")
-    qt = np.stack([t[c].to_numpy() for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")], axis=1)
+    qt = np.stack([t[c].to_numpy() for c in QT_COLUMNS], axis=1)
     R, tt = qt_to_pose(qt)
     return ph, int(ph_info["seed"]), R, tt
 
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
     for name in names:
         on = confs[name]
         t0 = time.perf_counter()
-        scene = Scene(ph.wall, stones, texture, optics.only(on) if on & {"highlights", "turbidity"} else None)
+        scene = Scene(ph.wall, stones, texture, optics.only(on) if on & set(OPTICS_EFFECTS) else None)
         feats = []
         for f in frames:
             img = render_frame(scene, camera, R[f], t[f], np.random.default_rng([video_seed, f]),

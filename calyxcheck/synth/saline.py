@@ -33,6 +33,7 @@ REALISMS = ("standard", "hard")
 # the hard level's effects, each of which can be switched alone (Optics.only, render_frame's
 # effects): the first two live in the scene's optics, the others in the frame's rendering
 HARD_EFFECTS = ("highlights", "turbidity", "medium", "sensor", "codec")
+OPTICS_EFFECTS = HARD_EFFECTS[:2]           # those of Optics.only
 FRAME_EFFECTS = HARD_EFFECTS[2:]            # those of render_frame's ``effects``
 JPEG_QUALITY = 40
 FPS = 30.0
